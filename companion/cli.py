@@ -1,0 +1,54 @@
+"""The ``companion`` command: a thin shell of subcommands.
+
+Each subcommand lives in its own module exposing ``configure_parser(parser)``
+and ``run(args) -> int``; modules are imported only when their command runs,
+so ``companion --help`` stays fast and a missing optional library only
+affects the command that needs it. User errors (``CompanionError``) become
+one line on stderr and exit code 2 — no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import CompanionError
+
+# name -> (module, one-line help). Add a line here to add a command.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("companion.daemon", "the onboard daemon: camera + laser -> MAVLink to the autopilot"),
+    "sitl": ("companion.sitl_cmd", "run the companion against a simulated world and a fake autopilot"),
+    "config": ("companion.config_cmd", "print the default configuration or the config reference"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Configure only the chosen command's parser (imports stay lazy).
+    full = argparse.ArgumentParser(
+        prog="companion",
+        description="Low-light stereo obstacle avoidance for ArduPilot and PX4: ZED 2 depth, enhanced "
+                    "and fused with a LIDAR-Lite, sent as MAVLink OBSTACLE_DISTANCE and DISTANCE_SENSOR.")
+    sub = full.add_subparsers(dest="command", metavar="COMMAND")
+    chosen = argv[0] if argv and argv[0] in COMMANDS else None
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        if name == chosen:
+            importlib.import_module(module).configure_parser(p)
+    args = full.parse_args(argv)
+    if args.command is None:
+        full.print_help()
+        return 2
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except CompanionError as exc:
+        print(f"companion {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
