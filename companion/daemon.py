@@ -1,0 +1,348 @@
+"""The daemon: the thin threaded shell around the pure pipeline.
+
+Threads, each supervised (an exception is counted, logged and retried with
+backoff; it never stops the others):
+    link       (companion.link)  heartbeat timer + receive loop, its own threads
+    camera     source.read() -> a one-slot mailbox; a new frame replaces an
+               unprocessed one, so the pipeline never lags behind the camera
+    pipeline   mailbox -> Pipeline.on_frame -> OBSTACLE_DISTANCE
+    range      range source -> DISTANCE_SENSOR on every sample
+    watchdog   (the caller's thread) staleness, heartbeat system_status, status line
+
+The heartbeat and DISTANCE_SENSOR never wait for the enhancer: they run in
+other threads and the frame path only ever holds the newest frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Config, load_config, parse_override
+from .frame import Attitude, DepthFrame, RangeSample
+from .pipeline import Pipeline
+
+UINT16_MAX = 65535
+
+
+class Mailbox:
+    """A one-slot queue that keeps only the newest item (and counts what it dropped)."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._item = None
+        self.dropped = 0
+
+    def put(self, item) -> None:
+        with self._cv:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self._cv.notify()
+
+    def get(self, timeout_s: float):
+        with self._cv:
+            if self._item is None:
+                self._cv.wait(timeout_s)
+            item, self._item = self._item, None
+            return item
+
+
+@dataclass
+class Stats:
+    """Counters the status line and the summary read. Written by one thread each."""
+
+    frames: int = 0
+    frames_refused: int = 0
+    obstacle_sent: int = 0
+    unknown_sent: int = 0
+    range_sent: int = 0
+    range_invalid: int = 0
+    errors: collections.Counter = field(default_factory=collections.Counter)
+    latencies_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
+    nearest_cm: int | None = None
+    last_fusion: str = "off"
+    last_scale: float = 1.0
+    stage_ms: dict = field(default_factory=dict)
+
+
+class Daemon:
+    """Wires sources, pipeline and link together; ``run(duration_s)`` blocks."""
+
+    def __init__(self, cfg: Config, pipeline: Pipeline, link, depth_source, range_source=None,
+                 recorder=None, clock=time.monotonic, status_line=None):
+        self.cfg, self.pipeline, self.link = cfg, pipeline, link
+        self.depth_source, self.range_source = depth_source, range_source
+        self.recorder, self.clock, self.status_line = recorder, clock, status_line
+        self.stats = Stats()
+        self.boot_s = clock()
+        self._stop = threading.Event()
+        self._mailbox = Mailbox()
+        self._latest_range: RangeSample | None = None
+        self._threads: list[threading.Thread] = []
+        self._send_lock = threading.Lock()
+        self._health = None
+
+    # --- helpers -------------------------------------------------------------------
+    def _event(self, kind: str, **fields) -> None:
+        if self.recorder is not None:
+            self.recorder.event(kind, self.clock(), **fields)
+
+    def _error(self, where: str, exc: BaseException) -> None:
+        self.stats.errors[where] += 1
+        self._event("error", stage=where, error=f"{type(exc).__name__}: {exc}")
+
+    def _send(self, name: str, kwargs: dict) -> None:
+        with self._send_lock:
+            self.link.send(name, **kwargs)
+        if self.recorder is not None:
+            self.recorder.output(name, self.clock(), kwargs)
+
+    def _attitude_at(self, t_s: float) -> Attitude | None:
+        att = self.link.attitude_at(t_s)
+        if att is not None and self.recorder is not None:
+            self.recorder.input_attitude(att)
+        return att
+
+    def _supervise(self, name: str, body, backoff_s=(0.1, 0.2, 0.5, 1.0, 2.0)):
+        """Run ``body`` until stopped; on an exception count it, back off and run it again."""
+        def loop():
+            failures = 0
+            while not self._stop.is_set():
+                try:
+                    body()
+                    failures = 0
+                except Exception as exc:  # noqa: BLE001 - a stage fault never ends the daemon
+                    self._error(name, exc)
+                    self._stop.wait(backoff_s[min(failures, len(backoff_s) - 1)])
+                    failures += 1
+        t = threading.Thread(target=loop, name=f"companion-{name}", daemon=True)
+        self._threads.append(t)
+        return t
+
+    # --- stage bodies --------------------------------------------------------------
+    def _camera_body(self) -> None:
+        src = self.depth_source
+        try:
+            src.open()
+            self._event("source_open", source=getattr(src, "name", "?"))
+            while not self._stop.is_set():
+                frame = src.read(0.1)
+                if frame is not None:
+                    self._mailbox.put(frame)
+        finally:
+            try:
+                src.close()
+            except Exception as exc:  # noqa: BLE001
+                self._error("camera-close", exc)
+
+    def _pipeline_body(self) -> None:
+        while not self._stop.is_set():
+            frame: DepthFrame | None = self._mailbox.get(0.1)
+            if frame is None:
+                continue
+            self.pipeline.set_autopilot(self.link.status().autopilot)
+            if self.recorder is not None:
+                self.recorder.input_frame(frame)
+            attitude = self._attitude_at(frame.t_s)
+            rng = self._latest_range
+            if rng is not None and self.recorder is not None:
+                self.recorder.input_range(rng)
+            result = self.pipeline.on_frame(frame, attitude, rng, self.clock())
+            self.stats.frames += 1
+            if result.refused:
+                self.stats.frames_refused += 1
+                self._event("frame_refused", reason=result.refused, seq=frame.seq)
+                continue
+            self.stats.stage_ms = result.timings_ms
+            self.stats.last_fusion, self.stats.last_scale = result.fusion_state, result.scale
+            if result.obstacle is not None:
+                self._send("OBSTACLE_DISTANCE", result.obstacle)
+                self.stats.obstacle_sent += 1
+                self.stats.latencies_ms.append((self.clock() - frame.t_s) * 1e3)
+                d = result.distances_cm
+                seen = d[d <= self.cfg.obstacle.max_distance_cm]
+                self.stats.nearest_cm = int(seen.min()) if seen.size else None
+
+    def _range_body(self) -> None:
+        src = self.range_source
+        try:
+            src.open()
+            self._event("source_open", source=getattr(src, "name", "?"))
+            while not self._stop.is_set():
+                sample = src.read(0.1)
+                if sample is None:
+                    continue
+                self._latest_range = sample
+                if not sample.valid:
+                    self.stats.range_invalid += 1
+                boot_ms = int((sample.t_s - self.boot_s) * 1000) + 1
+                kwargs = self.pipeline.on_range(sample, self.clock(), boot_ms)
+                if kwargs is not None:
+                    self._send("DISTANCE_SENSOR", kwargs)
+                    self.stats.range_sent += 1
+        finally:
+            try:
+                src.close()
+            except Exception as exc:  # noqa: BLE001
+                self._error("range-close", exc)
+
+    def _watchdog_once(self) -> None:
+        now = self.clock()
+        unknown = self.pipeline.on_tick(now)
+        if unknown is not None:
+            self._send("OBSTACLE_DISTANCE", unknown)
+            self.stats.unknown_sent += 1
+            self._event("stale", age_s=None)
+        status = self.pipeline.system_status(now)
+        self.link.set_system_status(status)
+        if status != self._health:
+            self._event("health", system_status=status)
+            self._health = status
+
+    # --- lifecycle -----------------------------------------------------------------
+    def start(self) -> None:
+        self.link.open()
+        self._supervise("camera", self._camera_body)
+        self._supervise("pipeline", self._pipeline_body)
+        if self.range_source is not None:
+            self._supervise("range", self._range_body)
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        self.link.close()
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def run(self, duration_s: float | None = None, tick_s: float = 0.02, status_every_s: float = 0.5) -> None:
+        """Block until ``duration_s`` passes or SIGINT/SIGTERM; the watchdog runs here."""
+        self.start()
+        end = None if duration_s is None else self.clock() + duration_s
+        next_status = self.clock()
+        try:
+            while not self._stop.is_set() and (end is None or self.clock() < end):
+                try:
+                    self._watchdog_once()
+                except Exception as exc:  # noqa: BLE001
+                    self._error("watchdog", exc)
+                if self.status_line is not None and self.clock() >= next_status:
+                    self.status_line(self)
+                    next_status += status_every_s
+                self._stop.wait(tick_s)
+        finally:
+            self.stop()
+
+    def request_stop(self, *_args) -> None:
+        self._stop.set()
+
+    def summary(self) -> dict:
+        lat = np.array(self.stats.latencies_ms) if self.stats.latencies_ms else np.array([np.nan])
+        return {
+            "frames": self.stats.frames, "frames_refused": self.stats.frames_refused,
+            "frames_dropped": self._mailbox.dropped,
+            "obstacle_distance_sent": self.stats.obstacle_sent, "unknown_sent": self.stats.unknown_sent,
+            "distance_sensor_sent": self.stats.range_sent,
+            "latency_p50_ms": float(np.nanpercentile(lat, 50)),
+            "latency_p99_ms": float(np.nanpercentile(lat, 99)),
+            "errors": dict(self.stats.errors),
+        }
+
+
+HEALTH_NAMES = {3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL"}
+
+
+def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: str = "run"):
+    """Compose a daemon from configuration: the composition root."""
+    from . import sources
+    from .link import MavlinkLink
+
+    enhancer = None
+    if cfg.enhancer.name != "none":
+        from .enhance import make_enhancer
+        enhancer = make_enhancer(cfg.enhancer.name, cfg.enhancer)
+    fusion = None
+    if cfg.fusion.enabled and cfg.rangefinder.source != "none":
+        from .fusion import ScaleFusion
+        fusion = ScaleFusion(cfg.fusion, cfg.rangefinder, cfg.camera)
+    tap = recorder.tap if recorder is not None else None
+    link = MavlinkLink(cfg.link, clock=clock, tap=tap)
+    depth = sources.open_depth_source(cfg, clock, world=world)
+    rng = sources.open_range_source(cfg, clock, link=link, world=world)
+    return Daemon(cfg, Pipeline(cfg, enhancer, fusion), link, depth, rng, recorder, clock)
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="TOML configuration file (see docs/config.md)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help="override one configuration key (repeatable)")
+    p.add_argument("--mavlink", metavar="URL", help="override link.url: /dev/ttyTHS0,921600, "
+                   "udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT")
+    p.add_argument("--enhancer", metavar="NAME", help="override enhancer.name")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--no-log", action="store_true", help="do not record this run")
+
+
+def config_from_args(args, base: dict | None = None) -> Config:
+    overrides = dict(base or {})
+    for text in args.set:
+        key, value = parse_override(text)
+        overrides[key] = value
+    if getattr(args, "mavlink", None):
+        overrides["link.url"] = args.mavlink
+    if getattr(args, "enhancer", None):
+        overrides["enhancer.name"] = args.enhancer
+    if getattr(args, "no_log", False):
+        overrides["log.enabled"] = False
+    return load_config(getattr(args, "config", None), overrides)
+
+
+def status_line(d: Daemon) -> None:
+    s = d.stats
+    link = d.link.status()
+    nearest = f"{s.nearest_cm / 100:.2f} m" if s.nearest_cm is not None else "none"
+    lat = np.median(s.latencies_ms) if s.latencies_ms else float("nan")
+    health = HEALTH_NAMES.get(d._health, "?")
+    print(f"\r[{d.clock() - d.boot_s:6.1f} s] frames {s.frames:5d} obstacle {s.obstacle_sent:5d} "
+          f"range {s.range_sent:5d} nearest {nearest:>8} latency {lat:5.1f} ms "
+          f"autopilot {link.autopilot or '-'}{'' if link.alive else ' (no heartbeat)'} "
+          f"fusion {s.last_fusion} {health}   ", end="", flush=True)
+
+
+def open_recorder(cfg: Config, argv, mode: str, clock=time.monotonic):
+    if not cfg.log.enabled:
+        return None
+    from .recorder import RunRecorder
+    return RunRecorder.create(cfg.log.dir, cfg, argv, clock=clock, mode=mode)
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.description = ("The onboard daemon. Reads the camera and the laser named in the configuration and "
+                     "talks MAVLink 2 to the autopilot (default /dev/ttyTHS0,921600). Stops on SIGINT or "
+                     "SIGTERM, flushing its run log.")
+    add_common_arguments(p)
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def run(args) -> int:
+    import sys
+    cfg = config_from_args(args)
+    recorder = open_recorder(cfg, sys.argv, "run")
+    daemon = build(cfg, recorder=recorder)
+    if not args.quiet:
+        daemon.status_line = status_line
+    signal.signal(signal.SIGTERM, daemon.request_stop)
+    daemon.run(args.duration)
+    print()
+    for k, v in daemon.summary().items():
+        print(f"{k:24s} {v}")
+    return 0

@@ -1,0 +1,197 @@
+"""The pure core of the companion: one depth frame in, one OBSTACLE_DISTANCE out.
+
+No threads, no sockets, no clock reads except ``perf_counter`` for stage
+timings (which never change an output). Time is passed in, so the same code
+runs live, in lock-step simulation and in replay, and gives the same
+messages for the same inputs.
+
+Stages, each in its own module:
+    enhance  (companion.enhance)   depth in -> better depth + confidence
+    fuse     (companion.fusion)    laser-corrected depth scale, ground mask
+    geometry (companion.geometry)  72 sector distances, exact per-pixel geometry
+    messages (companion.messages)  pymavlink kwargs, contract values
+
+Staleness (see docs/architecture.md): when the newest depth is older than
+``obstacle.stale_after_s`` the core emits ONE all-unknown OBSTACLE_DISTANCE
+(every element UINT16_MAX) so both autopilots drop what they believed at
+once, then stays silent until fresh depth arrives. Silence after that makes
+ArduPilot report "proximity: no data" (visible to the pilot, instead of a
+healthy-looking empty boundary) and makes PX4 stop; nothing stale is ever
+re-sent as fresh.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import geometry, messages
+from .config import Config
+from .frame import Attitude, DepthFrame, RangeSample
+
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
+
+UINT16_MAX = 65535
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What the core made of one frame."""
+
+    t_s: float                         # capture time of the frame
+    obstacle: dict | None              # OBSTACLE_DISTANCE kwargs, None if not sent
+    distances_cm: np.ndarray | None    # uint16[72] as computed (also when rate-capped)
+    refused: str | None = None         # why the frame was refused, if it was
+    fusion_state: str = "off"
+    scale: float = 1.0
+    timings_ms: dict = field(default_factory=dict)
+
+
+def _check_frame(frame: DepthFrame, last_t_s: float | None) -> str | None:
+    """Why a frame cannot be used, or None. Bad frames never become 'clear'."""
+    d = frame.depth_m
+    if not isinstance(d, np.ndarray) or d.ndim != 2:
+        return f"depth is not a 2-D array (got {type(d).__name__} {getattr(d, 'shape', '')})"
+    if d.dtype != np.float32:
+        return f"depth dtype is {d.dtype}, expected float32"
+    if d.shape != (frame.intrinsics.height, frame.intrinsics.width):
+        return (f"depth shape {d.shape} does not match intrinsics "
+                f"{frame.intrinsics.height}x{frame.intrinsics.width}")
+    if not math.isfinite(frame.t_s):
+        return "capture time is not finite"
+    if last_t_s is not None and frame.t_s <= last_t_s:
+        return f"capture time {frame.t_s:.6f} s does not advance (last {last_t_s:.6f} s)"
+    return None
+
+
+class Pipeline:
+    """Frame -> enhancer -> fusion -> geometry -> message kwargs.
+
+    ``layout_kind`` is 'fov' or 'px4'; with config layout 'auto' the daemon
+    calls :meth:`set_autopilot` when the heartbeat tells which autopilot it is
+    (ArduPilot until told otherwise: 'fov' is also safe for PX4 readers only
+    when the increment is >= 5 degrees, so PX4 is switched as soon as known).
+    """
+
+    def __init__(self, cfg: Config, enhancer=None, fusion=None):
+        self.cfg = cfg
+        self.enhancer = enhancer
+        self.fusion = fusion
+        self._autopilot = "ardupilot"
+        self._layout_cache: dict = {}
+        self._last_frame_t_s: float | None = None
+        self._last_sent_t_s: float | None = None     # capture time of the last frame sent
+        self._last_send_now_s: float | None = None   # companion time of the last send
+        self._stale_announced = False
+        self._last_range_t_s: float | None = None
+        self.frames_in = 0
+        self.frames_refused = 0
+
+    # --- configuration from the link ------------------------------------------------
+    def set_autopilot(self, kind: str | None) -> None:
+        if kind in ("ardupilot", "px4"):
+            self._autopilot = kind
+
+    @property
+    def layout_kind(self) -> str:
+        kind = self.cfg.obstacle.layout
+        if kind == "auto":
+            return "px4" if self._autopilot == "px4" else "fov"
+        return kind
+
+    def layout_for(self, frame: DepthFrame) -> "geometry.SectorLayout":
+        key = (self.layout_kind, frame.intrinsics, frame.mount)
+        layout = self._layout_cache.get(key)
+        if layout is None:
+            layout = geometry.make_layout(self.layout_kind, [(frame.intrinsics, frame.mount)])
+            self._layout_cache = {key: layout}
+        return layout
+
+    # --- the frame path ------------------------------------------------------------
+    def on_frame(self, frame: DepthFrame, attitude: Attitude | None,
+                 range_sample: RangeSample | None, now_s: float) -> FrameResult:
+        """Process one frame. ``attitude`` is the vehicle's at capture time."""
+        self.frames_in += 1
+        reason = _check_frame(frame, self._last_frame_t_s)
+        if reason is not None:
+            self.frames_refused += 1
+            return FrameResult(frame.t_s, None, None, refused=reason)
+        self._last_frame_t_s = frame.t_s
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+
+        if self.enhancer is not None:
+            frame = self.enhancer.enhance(frame)
+        t1 = time.perf_counter()
+        timings["enhance"] = (t1 - t0) * 1e3
+
+        exclude = None
+        fusion_state, scale = "off", 1.0
+        if self.fusion is not None:
+            fused = self.fusion.update(frame, range_sample, attitude, now_s)
+            frame, exclude = fused.frame, fused.ground_mask
+            fusion_state, scale = fused.state, fused.scale
+        t2 = time.perf_counter()
+        timings["fusion"] = (t2 - t1) * 1e3
+
+        roll = attitude.roll_rad if attitude is not None else 0.0
+        pitch = attitude.pitch_rad if attitude is not None else 0.0
+        layout = self.layout_for(frame)
+        distances = geometry.obstacle_distances_cm(frame.depth_m, frame.intrinsics, frame.mount,
+                                                   roll, pitch, layout, self.cfg.obstacle,
+                                                   exclude_mask=exclude)
+        t3 = time.perf_counter()
+        timings["geometry"] = (t3 - t2) * 1e3
+
+        obstacle = None
+        age_s = now_s - frame.t_s
+        min_period_s = 1.0 / self.cfg.obstacle.rate_cap_hz
+        if age_s > self.cfg.obstacle.stale_after_s:
+            pass  # too old already: never sent as fresh; the watchdog handles staleness
+        elif self._last_send_now_s is None or now_s - self._last_send_now_s >= min_period_s * 0.999:
+            obstacle = messages.obstacle_distance_kwargs(distances, layout, self.cfg.obstacle,
+                                                         int(round(frame.t_s * 1e6)))
+            self._last_sent_t_s = frame.t_s
+            self._last_send_now_s = now_s
+            self._stale_announced = False
+        timings["encode"] = (time.perf_counter() - t3) * 1e3
+        return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings)
+
+    def on_tick(self, now_s: float) -> dict | None:
+        """Staleness watchdog: the all-unknown message to send once when depth goes stale."""
+        if self.depth_fresh(now_s) or self._stale_announced or self._last_sent_t_s is None:
+            return None
+        self._stale_announced = True
+        layout = next(iter(self._layout_cache.values()), None)
+        if layout is None:
+            return None
+        return messages.unknown_obstacle_kwargs(layout, self.cfg.obstacle, int(round(now_s * 1e6)))
+
+    def depth_fresh(self, now_s: float) -> bool:
+        t = self._last_frame_t_s
+        return t is not None and now_s - t <= self.cfg.obstacle.stale_after_s
+
+    def system_status(self, now_s: float) -> int:
+        """MAV_STATE for our heartbeat: STANDBY before the first frame, CRITICAL when stale."""
+        if self._last_frame_t_s is None:
+            return MAV_STATE_STANDBY
+        return MAV_STATE_ACTIVE if self.depth_fresh(now_s) else MAV_STATE_CRITICAL
+
+    # --- the rangefinder path -------------------------------------------------------
+    def on_range(self, sample: RangeSample, now_s: float, time_boot_ms: int) -> dict | None:
+        """DISTANCE_SENSOR kwargs for a downward sample; None for samples we must not send.
+
+        A forward laser is never sent as DISTANCE_SENSOR: it would fight the
+        OBSTACLE_DISTANCE boundary in ArduPilot's proximity library.
+        """
+        if sample.orientation != 25:
+            return None
+        if self._last_range_t_s is not None and sample.t_s <= self._last_range_t_s:
+            return None  # a repeated sample is not news
+        self._last_range_t_s = sample.t_s
+        return messages.distance_sensor_kwargs(sample, max(1, int(time_boot_ms)))

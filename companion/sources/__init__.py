@@ -1,0 +1,77 @@
+"""The one place where depth and range sources are chosen.
+
+A depth source has ``open()``, ``read(timeout_s) -> DepthFrame | None``
+(None: nothing within the timeout) and ``close()``; a range source the same,
+returning ``RangeSample``. Every source raises ``SourceError`` (or
+``SourceUnavailable`` when its library or device is absent) with a message
+that names the device or file. Simulated sources come from ``sitl``; they are
+picked here by name like any other, never by ``if sim:`` deeper down.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Protocol
+
+from ..config import Config
+from ..errors import ConfigError
+from ..frame import DepthFrame, RangeSample
+
+
+class DepthSource(Protocol):
+    name: str
+
+    def open(self) -> None: ...
+    def read(self, timeout_s: float) -> DepthFrame | None: ...
+    def close(self) -> None: ...
+
+
+class RangeSource(Protocol):
+    name: str
+
+    def open(self) -> None: ...
+    def read(self, timeout_s: float) -> RangeSample | None: ...
+    def close(self) -> None: ...
+
+
+def camera_mount(cfg: Config):
+    from ..frame import Mount
+    c = cfg.camera
+    return Mount(c.mount_yaw_deg, c.mount_pitch_deg, c.mount_roll_deg, c.mount_x_m, c.mount_y_m, c.mount_z_m)
+
+
+def open_depth_source(cfg: Config, clock=time.monotonic, world=None) -> DepthSource:
+    """The depth source named by ``camera.source``; ``world`` feeds the 'sim' source."""
+    name = cfg.camera.source
+    if name == "sim":
+        from sitl.simple_world import SimpleDepthSource, SimpleWorld
+        return SimpleDepthSource(world or SimpleWorld(), fps=cfg.camera.fps, clock=clock,
+                                 mount=camera_mount(cfg))
+    if name == "zed":
+        from .zed import ZedSource
+        return ZedSource(cfg.camera, clock)
+    if name == "uvc":
+        from .uvc import UvcSource
+        return UvcSource(cfg.camera, clock)
+    if name == "files":
+        from .files import FilesSource
+        return FilesSource(cfg.camera, clock)
+    raise ConfigError(f"config key 'camera.source' = {name!r}: no such source")
+
+
+def open_range_source(cfg: Config, clock=time.monotonic, link=None, world=None) -> RangeSource | None:
+    """The rangefinder named by ``rangefinder.source`` (None for 'none')."""
+    r = cfg.rangefinder
+    if r.source == "none":
+        return None
+    if r.source == "sim":
+        from sitl.simple_world import SimpleRangeSource, SimpleWorld
+        return SimpleRangeSource(world or SimpleWorld(), rate_hz=r.rate_hz, clock=clock, min_cm=r.min_cm,
+                                 max_cm=r.max_cm, sensor_id=r.sensor_id)
+    if r.source == "lidarlite":
+        from .lidarlite import LidarLiteSource
+        return LidarLiteSource(r, clock)
+    if r.source == "mavlink":
+        from .mavlink_range import MavlinkRangeSource
+        return MavlinkRangeSource(link, r)
+    raise ConfigError(f"config key 'rangefinder.source' = {r.source!r}: no such source")
