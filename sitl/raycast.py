@@ -1,0 +1,202 @@
+"""Vectorised ray casting into a :class:`~sitl.scene.Scene` (numpy, one origin, many rays).
+
+Rays are ``origin + t * dirs``. For a pinhole camera the directions are ``((u - cx) / fx,
+(v - cy) / fy, 1)`` in the camera frame, rotated to the world: with that unnormalised form the ray
+parameter ``t`` IS the depth Z along the optical axis, which is what ZED depth means. For a beam
+(the LIDAR-Lite) pass a unit direction and ``t`` is the range.
+
+Camera optical frame: x right, y down, z forward (OpenCV); world: NED (see sitl.scene).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from companion.frame import Intrinsics
+
+from .scene import Box, Cylinder, Plane, Scene
+
+EPS_M = 1e-4
+
+
+@lru_cache(maxsize=16)
+def camera_rays(intr: Intrinsics) -> np.ndarray:
+    """(H*W, 3) float32 ray directions in the camera frame, z = 1, row-major (cached per intrinsics)."""
+    u = (np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+    v = (np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
+    a, b = np.meshgrid(u, v)
+    rays = np.stack([a.ravel(), b.ravel(), np.ones(a.size, np.float32)], axis=1)
+    rays.setflags(write=False)
+    return rays
+
+
+def _hit_plane(p: Plane, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    denom = d @ p.normal.astype(np.float32)
+    num = np.float32((p.point - o) @ p.normal)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = num / denom
+    ok = t > EPS_M
+    if p.extent is not None:
+        rel = o - p.point
+        for axis, half in zip((p.axis_u, p.axis_v), p.extent):
+            coord = np.float32(rel @ axis) + t * (d @ axis.astype(np.float32))
+            ok &= np.abs(coord) <= half
+    return np.where(ok, t, np.inf).astype(np.float32)
+
+
+def _hit_box(b: Box, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    ol = (b.rot.T @ (o - b.center)).astype(np.float32)
+    dl = d @ b.rot.astype(np.float32)                    # rows: box-frame directions
+    h = b.half.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dl
+        t1 = (-h - ol) * inv
+        t2 = (h - ol) * inv
+    tmin = np.fmax.reduce(np.fmin(t1, t2), axis=1)
+    tmax = np.fmin.reduce(np.fmax(t1, t2), axis=1)
+    t = np.where(tmin > EPS_M, tmin, tmax)                # from inside: the far wall
+    return np.where((tmax >= tmin) & (t > EPS_M), t, np.inf).astype(np.float32)
+
+
+def _hit_cylinder(c: Cylinder, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    ox, oy, oz = float(o[0] - c.center[0]), float(o[1] - c.center[1]), float(o[2])
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    a = dx * dx + dy * dy
+    b = 2.0 * (ox * dx + oy * dy)
+    cc = ox * ox + oy * oy - c.radius * c.radius
+    disc = b * b - 4.0 * a * cc
+    root = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_near = (-b - root) / (2.0 * a)
+        t_far = (-b + root) / (2.0 * a)
+    best = np.full(d.shape[0], np.inf, np.float32)
+    for t in (t_far, t_near):                             # near overwrites far where both are valid
+        z = oz + t * dz
+        ok = (disc >= 0) & (a > 1e-12) & (t > EPS_M) & (z >= c.z_top) & (z <= c.z_bottom)
+        best = np.where(ok, np.minimum(best, t), best)
+    for z_cap in (c.z_top, c.z_bottom):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (z_cap - oz) / dz
+        x, y = ox + t * dx, oy + t * dy
+        ok = (t > EPS_M) & (x * x + y * y <= c.radius * c.radius)
+        best = np.where(ok, np.minimum(best, t), best)
+    return best.astype(np.float32)
+
+
+def intersect(prim, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Ray parameter of the first hit with one primitive, +inf for a miss. (N,) float32."""
+    if isinstance(prim, Plane):
+        return _hit_plane(prim, o, d)
+    if isinstance(prim, Box):
+        return _hit_box(prim, o, d)
+    return _hit_cylinder(prim, o, d)
+
+
+def bounding_sphere(prim) -> tuple[np.ndarray, float] | None:
+    """(centre, radius) enclosing a finite primitive; None for an infinite plane."""
+    if isinstance(prim, Plane):
+        return None if prim.extent is None else (prim.point, float(np.linalg.norm(prim.extent)))
+    if isinstance(prim, Box):
+        return prim.center, float(np.linalg.norm(prim.half))
+    half_h = (prim.z_bottom - prim.z_top) / 2.0
+    centre = np.array([prim.center[0], prim.center[1], prim.z_top + half_h])
+    return centre, float(np.hypot(prim.radius, half_h))
+
+
+def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First hit of each ray: (t float32 (N,), primitive index int16 (N,), -1 for no hit, t = +inf)."""
+    o = np.asarray(origin, np.float64).reshape(3)
+    d = np.asarray(dirs, np.float32).reshape(-1, 3)
+    t_best = np.full(d.shape[0], np.inf, np.float32)
+    ids = np.full(d.shape[0], -1, np.int16)
+    d2 = None
+    for k, prim in enumerate(scene.primitives):
+        sphere = bounding_sphere(prim)
+        idx = None
+        if sphere is not None:
+            # Only rays passing within the bounding sphere can hit: cheap test, exact cull.
+            rel = (sphere[0] - o).astype(np.float32)
+            dist2 = float(rel @ rel)
+            if dist2 > sphere[1] ** 2:                      # origin outside the sphere
+                if d2 is None:
+                    d2 = np.einsum("ij,ij->i", d, d)
+                proj = d @ rel
+                near = (proj > 0) & (dist2 - proj * proj / d2 <= np.float32(sphere[1] ** 2 * 1.0001))
+                idx = np.flatnonzero(near)
+                if idx.size == 0:
+                    continue
+        if idx is None:
+            t = intersect(prim, o, d)
+            closer = t < t_best
+            t_best[closer] = t[closer]
+            ids[closer] = k
+        else:
+            t = intersect(prim, o, d[idx])
+            closer = t < t_best[idx]
+            t_best[idx[closer]] = t[closer]
+            ids[idx[closer]] = k
+    return t_best, ids
+
+
+def surface_coords(prim, points: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u_m, v_m, |cos incidence|) at hit points (N, 3) of one primitive."""
+    dn = dirs / np.sqrt(np.einsum("ij,ij->i", dirs, dirs))[:, None]
+    if isinstance(prim, Plane):
+        rel = points - prim.point.astype(np.float32)
+        return (rel @ prim.axis_u.astype(np.float32), rel @ prim.axis_v.astype(np.float32),
+                np.abs(dn @ prim.normal.astype(np.float32)))
+    if isinstance(prim, Box):
+        rot = prim.rot.astype(np.float32)
+        pl = (points - prim.center.astype(np.float32)) @ rot   # box frame
+        face = np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
+        u = np.where(face == 0, pl[:, 1], pl[:, 0])
+        v = np.where(face == 2, pl[:, 1] + 2 * prim.half[1], pl[:, 2])  # offset so faces differ
+        normal_l = np.zeros_like(pl)
+        normal_l[np.arange(len(pl)), face] = 1.0
+        cos = np.abs(np.sum((dn @ rot) * normal_l, axis=1))
+        return u, v, cos
+    rel_x = points[:, 0] - np.float32(prim.center[0])
+    rel_y = points[:, 1] - np.float32(prim.center[1])
+    r = np.hypot(rel_x, rel_y)
+    side = r > prim.radius * 0.999
+    cap_side = (np.abs(points[:, 2] - prim.z_top) < 1e-4) | (np.abs(points[:, 2] - prim.z_bottom) < 1e-4)
+    side &= ~cap_side
+    u = np.where(side, np.arctan2(rel_y, rel_x) * prim.radius, rel_x)
+    v = np.where(side, points[:, 2], rel_y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos_side = np.abs(dn[:, 0] * rel_x + dn[:, 1] * rel_y) / np.maximum(r, 1e-9)
+    cos = np.where(side, cos_side, np.abs(dn[:, 2]))
+    return u, v, cos
+
+
+def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids: np.ndarray,
+          pixel_rad: float) -> np.ndarray:
+    """Albedo (float32 (N,) in [0, 1]) seen along each ray; ``pixel_rad`` = angular pixel size (1/fx)."""
+    o = np.asarray(origin, np.float32).reshape(3)
+    out = np.full(t.shape, scene.background, np.float32)
+    order = np.argsort(ids, kind="stable")                 # group rays by surface, one sort
+    bounds = np.searchsorted(ids[order], np.arange(-1, len(scene.primitives) + 1))
+    for k, prim in enumerate(scene.primitives):
+        sel = order[bounds[k + 1]:bounds[k + 2]]
+        if sel.size == 0:
+            continue
+        d = dirs[sel]
+        pts = o + t[sel, None] * d
+        u, v, cos = surface_coords(prim, pts, d)
+        rng_m = t[sel] * np.sqrt(np.einsum("ij,ij->i", d, d))
+        footprint = rng_m * np.float32(pixel_rad) / np.maximum(cos, np.float32(0.1))
+        pattern = prim.texture.sample(u.astype(np.float32), v.astype(np.float32), footprint.astype(np.float32))
+        out[sel] = np.clip(prim.reflectance * (1.0 + prim.texture.contrast * pattern), 0.0, 1.0)
+    return out
+
+
+def render(scene: Scene, intr: Intrinsics, world_from_cam: np.ndarray, cam_pos: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact depth Z (float32 HxW, +inf = nothing hit), albedo (float32 HxW), surface ids (int16 HxW)."""
+    dirs = camera_rays(intr) @ np.asarray(world_from_cam, np.float32).T
+    t, ids = cast(scene, cam_pos, dirs)
+    albedo = shade(scene, cam_pos, dirs, t, ids, 1.0 / intr.fx)
+    shape = (intr.height, intr.width)
+    return t.reshape(shape), albedo.reshape(shape), ids.reshape(shape)

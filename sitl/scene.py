@@ -1,0 +1,293 @@
+"""Scenes: textured planes, boxes and cylinders, read from TOML/JSON files or built in.
+
+World frame: local NED, as MAVLink's LOCAL_POSITION_NED — x north (forward at yaw 0), y east (right),
+z down, metres. The ground is usually the plane z = 0; a point 1.5 m above it has z = -1.5.
+
+A primitive's surface colour is ``reflectance * (1 + contrast * n(u, v))`` clipped to [0, 1], where
+n is the texture's zero-mean pattern in [-1, 1] and (u, v) are metres along the surface; so
+``reflectance`` is the mean albedo, and a 'flat' texture is a uniform surface (which stereo cannot
+match — the real camera leaves holes there too).
+
+Scene file (TOML; JSON with the same keys also works)::
+
+    name = "room"
+    background = 0.02                  # albedo of rays that hit nothing (night sky)
+    [[primitive]]
+    kind = "plane"                     # plane | box | cylinder
+    name = "floor"
+    point = [0, 0, 0]
+    normal = [0, 0, -1]
+    extent = [5, 5]                    # optional half sizes along the plane's (u, v) axes; none = infinite
+    reflectance = 0.3
+    texture = { kind = "noise", size_m = 2.0, contrast = 0.6, seed = 1 }
+    [[primitive]]
+    kind = "box"                       # centre, size = full sizes, yaw_deg about z
+    center = [4, 0, -1]
+    size = [0.6, 2, 2]
+    [[primitive]]
+    kind = "cylinder"                  # vertical: centre x, y; z_top < z_bottom (z is down)
+    center = [3, 1]
+    radius = 0.1
+    z_top = -2.5
+    z_bottom = 0
+
+Texture kinds: ``noise`` (1/f^beta, seed, beta), ``checker``, ``bricks``, ``stripes``, ``flat``,
+``image`` (``path`` to a real 8-bit image, e.g. one from ../shared/data, tiled ``size_m`` wide).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from companion.errors import DataError
+
+SCENE_DIR = Path(__file__).resolve().parent / "scenes"
+TEX_PX = 256            # texture tile side, texels
+MIP_LEVELS = 6          # pre-blurred copies for distant surfaces (anti-aliasing)
+
+
+# --------------------------------------------------------------------------------------------- textures
+@dataclass
+class Texture:
+    """A periodic pattern in [-1, 1], ``size_m`` metres per tile, with blurred levels for distance."""
+
+    kind: str
+    size_m: float
+    contrast: float
+    levels: list[np.ndarray] = field(repr=False)
+
+    def sample(self, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
+        """Pattern value at surface coordinates (metres), filtered for a pixel footprint (metres)."""
+        if self.kind == "flat" or u_m.size == 0:
+            return np.zeros(u_m.shape, np.float32)
+        scale = TEX_PX / self.size_m
+        x = np.mod(u_m.reshape(-1) * np.float32(scale), TEX_PX).astype(np.float32)
+        y = np.mod(v_m.reshape(-1) * np.float32(scale), TEX_PX).astype(np.float32)
+        level = np.clip(np.floor(np.log2(np.maximum(footprint_m.reshape(-1) * scale, 1e-6))) + 1,
+                        0, MIP_LEVELS - 1).astype(np.int8)
+        out = np.empty(x.size, np.float32)
+        levels_used = np.unique(level)
+        for k in levels_used:                        # bilinear lookup in the level for this distance
+            sel = slice(None) if len(levels_used) == 1 else np.flatnonzero(level == k)
+            out[sel] = _remap_wrap(self.levels[k], x[sel], y[sel])
+        return out.reshape(u_m.shape)
+
+
+def _remap_wrap(tile: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a periodic tile at texel coordinates (1-D arrays), via cv2.remap."""
+    n = x.size
+    cols = 1024                                  # remap maps must stay under 32767 rows and columns
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n], my[:n] = x, y
+    res = cv2.remap(tile, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return res.reshape(-1)[:n]
+
+
+def _pattern(spec: dict, where: str) -> np.ndarray:
+    kind = spec.get("kind", "noise")
+    n = TEX_PX
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float32) / n
+    if kind == "noise":
+        rng = np.random.default_rng(int(spec.get("seed", 0)))
+        beta = float(spec.get("beta", 1.0))
+        f = np.hypot(*np.meshgrid(np.fft.fftfreq(n), np.fft.fftfreq(n)))
+        f[0, 0] = 1.0
+        spectrum = np.fft.fft2(rng.standard_normal((n, n))) / f ** beta
+        spectrum[0, 0] = 0.0
+        p = np.real(np.fft.ifft2(spectrum))
+        return p / (3.0 * p.std())                   # about +-1 at 3 sigma
+    if kind == "checker":
+        k = int(spec.get("squares", 8))
+        return np.where((np.floor(xx * k) + np.floor(yy * k)) % 2 == 0, 1.0, -1.0)
+    if kind == "stripes":
+        k = int(spec.get("stripes", 8))
+        return np.sin(2 * np.pi * k * xx)
+    if kind == "bricks":
+        rows = int(spec.get("rows", 8))
+        row = np.floor(yy * rows)
+        shifted = xx * rows / 2 + 0.5 * (row % 2)
+        mortar = (np.abs(yy * rows - np.round(yy * rows)) < 0.06) | (np.abs(shifted - np.round(shifted)) < 0.03)
+        rng = np.random.default_rng(int(spec.get("seed", 0)))
+        jitter = rng.uniform(-0.3, 0.3, (rows, rows + 1))[row.astype(int) % rows,
+                                                        np.floor(shifted).astype(int) % (rows + 1)]
+        return np.where(mortar, -1.0, 0.4 + jitter)
+    if kind == "flat":
+        return np.zeros((n, n))
+    if kind == "image":
+        path = spec.get("path")
+        if not path:
+            raise DataError(f"{where}: texture kind 'image' needs a 'path'")
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise DataError(f"{where}: texture image '{path}' cannot be read")
+        g = cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
+        return (g - g.mean()) / max(3.0 * g.std(), 1e-3)
+    raise DataError(f"{where}: texture kind {kind!r} unknown (noise, checker, stripes, bricks, flat, image)")
+
+
+def make_texture(spec: dict | None, where: str = "texture") -> Texture:
+    spec = dict(spec or {"kind": "flat"})
+    size_m = float(spec.get("size_m", 1.0))
+    if not size_m > 0:
+        raise DataError(f"{where}: size_m = {size_m}: must be > 0")
+    base = np.clip(_pattern(spec, where), -1.0, 1.0).astype(np.float32)
+    levels = [base]
+    for k in range(1, MIP_LEVELS):
+        sigma = 0.5 * 2 ** k
+        pad = int(min(TEX_PX // 2, math.ceil(3 * sigma)))      # wrap so the blurred tile still tiles
+        wide = np.pad(base, pad, mode="wrap")
+        levels.append(np.ascontiguousarray(cv2.GaussianBlur(wide, (0, 0), sigma)[pad:-pad, pad:-pad]))
+    return Texture(spec.get("kind", "noise"), size_m, float(spec.get("contrast", 0.6)), levels)
+
+
+# ------------------------------------------------------------------------------------------- primitives
+def _vec(d: dict, key: str, n: int, where: str, default=None) -> np.ndarray:
+    v = d.get(key, default)
+    if v is None:
+        raise DataError(f"{where}: missing '{key}'")
+    try:
+        a = np.asarray(v, dtype=np.float64).reshape(n)
+    except (ValueError, TypeError) as exc:
+        raise DataError(f"{where}: '{key}' = {v!r}: must be {n} numbers") from exc
+    if not np.all(np.isfinite(a)):
+        raise DataError(f"{where}: '{key}' = {v!r}: must be finite")
+    return a
+
+
+@dataclass
+class Primitive:
+    kind: str
+    name: str
+    reflectance: float
+    texture: Texture
+
+
+@dataclass
+class Plane(Primitive):
+    point: np.ndarray = None
+    normal: np.ndarray = None
+    axis_u: np.ndarray = None
+    axis_v: np.ndarray = None
+    extent: np.ndarray | None = None     # half sizes along u, v; None = infinite
+
+
+@dataclass
+class Box(Primitive):
+    center: np.ndarray = None
+    half: np.ndarray = None
+    rot: np.ndarray = None               # world_from_box (yaw about z)
+
+
+@dataclass
+class Cylinder(Primitive):
+    center: np.ndarray = None            # x, y
+    radius: float = 0.0
+    z_top: float = 0.0
+    z_bottom: float = 0.0
+
+
+def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two in-plane unit axes; v points 'down' (towards +z) for vertical planes."""
+    n = normal / np.linalg.norm(normal)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    v = ref - n * (ref @ n)
+    v /= np.linalg.norm(v)
+    u = np.cross(v, n)
+    return u, v
+
+
+def make_primitive(d: dict, index: int) -> Primitive:
+    kind = d.get("kind")
+    name = str(d.get("name", f"{kind}{index}"))
+    where = f"primitive {index} ({name})"
+    refl = float(d.get("reflectance", 0.5))
+    if not 0.0 <= refl <= 1.0:
+        raise DataError(f"{where}: reflectance = {refl}: must be from 0 to 1")
+    tex = make_texture(d.get("texture"), f"{where} texture")
+    if kind == "plane":
+        n = _vec(d, "normal", 3, where)
+        if np.linalg.norm(n) < 1e-9:
+            raise DataError(f"{where}: normal must not be zero")
+        n = n / np.linalg.norm(n)
+        u, v = _plane_axes(n)
+        ext = d.get("extent")
+        return Plane(kind, name, refl, tex, _vec(d, "point", 3, where), n, u, v,
+                     None if ext is None else _vec(d, "extent", 2, where))
+    if kind == "box":
+        size = _vec(d, "size", 3, where)
+        if np.any(size <= 0):
+            raise DataError(f"{where}: size must be positive")
+        yaw = math.radians(float(d.get("yaw_deg", 0.0)))
+        c, s = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return Box(kind, name, refl, tex, _vec(d, "center", 3, where), size / 2.0, rot)
+    if kind == "cylinder":
+        r = float(d.get("radius", 0.0))
+        zt, zb = float(d.get("z_top", -2.0)), float(d.get("z_bottom", 0.0))
+        if r <= 0 or zt >= zb:
+            raise DataError(f"{where}: needs radius > 0 and z_top < z_bottom (z is down)")
+        return Cylinder(kind, name, refl, tex, _vec(d, "center", 2, where), r, zt, zb)
+    raise DataError(f"{where}: kind {kind!r} unknown (plane, box, cylinder)")
+
+
+@dataclass
+class Scene:
+    name: str
+    primitives: list[Primitive]
+    background: float = 0.02
+    source: str = ""
+
+    def index(self, name: str) -> int:
+        for i, p in enumerate(self.primitives):
+            if p.name == name:
+                return i
+        raise DataError(f"scene '{self.name}' has no primitive named {name!r}")
+
+
+def scene_from_dict(data: dict, source: str = "<dict>") -> Scene:
+    prims = data.get("primitive")
+    if not isinstance(prims, list) or not prims:
+        raise DataError(f"scene {source}: needs a non-empty [[primitive]] list")
+    try:
+        built = [make_primitive(p, i) for i, p in enumerate(prims)]
+    except DataError as exc:
+        raise DataError(f"scene {source}: {exc}") from exc
+    return Scene(str(data.get("name", Path(source).stem)), built, float(data.get("background", 0.02)), source)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read a scene from a .toml or .json file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DataError(f"scene file '{p}' cannot be read: {exc.strerror}") from exc
+    try:
+        data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"scene file '{p}' is not valid {p.suffix[1:].upper()}: {exc}") from exc
+    return scene_from_dict(data, str(p))
+
+
+def builtin_names() -> list[str]:
+    return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
+
+
+def get_scene(name_or_path: str) -> Scene:
+    """A built-in scene by name (room, corridor, yard, screen, wall) or a scene file path."""
+    p = SCENE_DIR / f"{name_or_path}.toml"
+    if p.exists():
+        return load_scene(p)
+    if Path(name_or_path).suffix in (".toml", ".json"):
+        return load_scene(name_or_path)
+    raise DataError(f"scene {name_or_path!r}: not a built-in ({', '.join(builtin_names())}) nor a scene file")
