@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("companion.daemon", "the onboard daemon: camera + laser -> MAVLink to the autopilot"),
     "sitl": ("companion.sitl_cmd", "run the companion against a simulated world and a fake autopilot"),
     "config": ("companion.config_cmd", "print the default configuration or the config reference"),
+    "inspect": ("companion.logview", "summarise a run folder or any .tlog: tables, --plots, --json"),
+    "replay": ("companion.replay", "re-run the pipeline on a recorded run and compare its messages"),
 }
 
 

@@ -126,7 +126,10 @@ class ObstacleConfig:
 class LogConfig:
     enabled: bool = setting(True, "record every run to a run folder")
     dir: str = setting("runs", "where run folders are created")
-    depth_every_n: int = setting(0, "store every Nth depth frame (0 = none)", lo=0, hi=100000)
+    replay_frames: bool = setting(True, "store every depth frame given to the pipeline (exact, compressed) "
+                                        "so the run can be replayed; rotated within disk_budget_mb")
+    depth_every_n: int = setting(0, "also store every Nth depth frame as a 16-bit PNG in mm for viewing "
+                                    "(0 = none)", lo=0, hi=100000)
     disk_budget_mb: float = setting(1024.0, "largest size of all stored depth frames; oldest are removed",
                                     lo=1.0, hi=1e6)
 
