@@ -307,7 +307,8 @@ class RunRecorder:
     ``input_attitude(att)`` records attitudes for inspection only.
     """
 
-    def __init__(self, path: Path, cfg: Config, argv, mode: str, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, path: Path, cfg: Config, argv, mode: str, clock: Callable[[], float] = time.monotonic,
+                 frame_queue: int = FRAME_QUEUE_SIZE):
         self.path = Path(path)
         self.cfg = cfg
         self.mode = mode
@@ -321,7 +322,7 @@ class RunRecorder:
         self._frame_n = 0
         self._closed = False
         self._records: queue.Queue = queue.Queue(RECORD_QUEUE_SIZE)
-        self._frames: queue.Queue = queue.Queue(FRAME_QUEUE_SIZE)
+        self._frames: queue.Queue = queue.Queue(frame_queue)
         self._store_frames = bool(getattr(cfg.log, "replay_frames", True))
         frames_dir = self.path / FRAMES_DIR
         frames_dir.mkdir(parents=True, exist_ok=True)
@@ -352,8 +353,12 @@ class RunRecorder:
 
     @classmethod
     def create(cls, base_dir: str | Path, cfg: Config, argv, clock: Callable[[], float] = time.monotonic,
-               mode: str | None = None) -> "RunRecorder":
-        """Make ``base_dir/<UTC yyyymmddThhmmssZ>-<mode>/`` (a ``-2``.. suffix if taken) and start."""
+               mode: str | None = None, frame_queue: int = FRAME_QUEUE_SIZE) -> "RunRecorder":
+        """Make ``base_dir/<UTC yyyymmddThhmmssZ>-<mode>/`` (a ``-2``.. suffix if taken) and start.
+
+        ``frame_queue``: frames that may wait for compression before new ones are dropped
+        (each holds a copy of the frame's arrays, about 1 MB at 640x360).
+        """
         mode = mode or _mode_from_argv(argv)
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         base = Path(base_dir)
@@ -370,7 +375,7 @@ class RunRecorder:
                 raise LogError(f"cannot find a free run folder name in '{base}'")
         except OSError as exc:
             raise LogError(f"cannot create run folder in '{base}': {exc.strerror}") from exc
-        return cls(path, cfg, argv, mode, clock)
+        return cls(path, cfg, argv, mode, clock, frame_queue)
 
     # --- what callers record ---------------------------------------------------------
     def _put(self, item: tuple) -> None:
