@@ -31,6 +31,25 @@ from .pipeline import Pipeline
 UINT16_MAX = 65535
 
 
+class SystemdNotifier:
+    """sd_notify(3) over $NOTIFY_SOCKET without a dependency; a no-op when not under systemd."""
+
+    def __init__(self, address: str | None):
+        self.address = address
+        if address and address.startswith("@"):
+            self.address = "\0" + address[1:]   # abstract socket namespace
+
+    def notify(self, message: str) -> None:
+        if not self.address:
+            return
+        import socket
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+                s.sendto(message.encode(), self.address)
+        except OSError:
+            pass  # systemd gone: nothing to tell
+
+
 class Mailbox:
     """A one-slot queue that keeps only the newest item (and counts what it dropped)."""
 
@@ -76,7 +95,7 @@ class Daemon:
     """Wires sources, pipeline and link together; ``run(duration_s)`` blocks."""
 
     def __init__(self, cfg: Config, pipeline: Pipeline, link, depth_source, range_source=None,
-                 recorder=None, clock=time.monotonic, status_line=None):
+                 recorder=None, clock=time.monotonic, status_line=None, notifier=None):
         self.cfg, self.pipeline, self.link = cfg, pipeline, link
         self.depth_source, self.range_source = depth_source, range_source
         self.recorder, self.clock, self.status_line = recorder, clock, status_line
@@ -88,6 +107,7 @@ class Daemon:
         self._threads: list[threading.Thread] = []
         self._send_lock = threading.Lock()
         self._health = None
+        self.notifier = notifier or SystemdNotifier(None)
 
     # --- helpers -------------------------------------------------------------------
     def _event(self, kind: str, **fields) -> None:
@@ -200,6 +220,9 @@ class Daemon:
             self._send("OBSTACLE_DISTANCE", unknown)
             self.stats.unknown_sent += 1
             self._event("stale", age_s=None)
+        # The systemd watchdog is fed only while every stage thread is alive.
+        if all(t.is_alive() for t in self._threads):
+            self.notifier.notify("WATCHDOG=1")
         status = self.pipeline.system_status(now)
         self.link.set_system_status(status)
         if status != self._health:
@@ -215,8 +238,10 @@ class Daemon:
             self._supervise("range", self._range_body)
         for t in self._threads:
             t.start()
+        self.notifier.notify("READY=1")
 
     def stop(self) -> None:
+        self.notifier.notify("STOPPING=1")
         self._stop.set()
         for t in self._threads:
             t.join(timeout=1.0)
@@ -338,6 +363,8 @@ def run(args) -> int:
     cfg = config_from_args(args)
     recorder = open_recorder(cfg, sys.argv, "run")
     daemon = build(cfg, recorder=recorder)
+    import os
+    daemon.notifier = SystemdNotifier(os.environ.get("NOTIFY_SOCKET"))
     if not args.quiet:
         daemon.status_line = status_line
     signal.signal(signal.SIGTERM, daemon.request_stop)
