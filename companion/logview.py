@@ -678,9 +678,7 @@ def _plot_heatmap(plt, log, t, d, maxd, last, path, dpi, s, c):
     seen = ~np.isnan(grid).all(axis=0)
     lo, hi = (np.nonzero(seen)[0][[0, -1]] if seen.any() else (0, m.shape[1] - 1))
     lo, hi = max(lo - 2, 0), min(hi + 2, m.shape[1] - 1)
-    cmap = plt.get_cmap("inferno").copy()
-    cmap.set_bad("0.8")
-    cmap.set_over("#bfe3ff")
+    cmap = plt.get_cmap("inferno").with_extremes(bad="0.8", over="#bfe3ff")
     fig, ax = plt.subplots(figsize=(8, 3.8))
     inc = _increment_deg(last)
     im = ax.imshow(grid[:, lo:hi + 1].T, aspect="auto", origin="lower", cmap=cmap, vmin=0, vmax=max_m,
