@@ -21,6 +21,16 @@ from .scene import Box, Cylinder, Plane, Scene
 EPS_M = 1e-4
 
 
+# (N, 3) products through einsum, not BLAS: a threaded BLAS on a busy 2-core machine makes these
+# small-inner-dimension products 50x slower than a plain loop.
+def _dot(a: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,j->i", a, np.asarray(v, np.float32))
+
+
+def _mat(a: np.ndarray, m: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,jk->ik", a, np.asarray(m, np.float32))
+
+
 @lru_cache(maxsize=16)
 def camera_rays(intr: Intrinsics) -> np.ndarray:
     """(H*W, 3) float32 ray directions in the camera frame, z = 1, row-major (cached per intrinsics)."""
@@ -32,8 +42,24 @@ def camera_rays(intr: Intrinsics) -> np.ndarray:
     return rays
 
 
+@lru_cache(maxsize=16)
+def _pixel_axes(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    u = (np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+    v = (np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
+    return u, v
+
+
+def world_rays(intr: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
+    """Camera rays rotated to the world, (H*W, 3) float32: a * R[:, 0] + b * R[:, 1] + R[:, 2]."""
+    u, v = _pixel_axes(intr)
+    r = np.asarray(world_from_cam, np.float32)
+    out = u[None, :, None] * r[:, 0] + v[:, None, None] * r[:, 1]
+    out += r[:, 2]
+    return out.reshape(-1, 3)
+
+
 def _hit_plane(p: Plane, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    denom = d @ p.normal.astype(np.float32)
+    denom = _dot(d, p.normal)
     num = np.float32((p.point - o) @ p.normal)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = num / denom
@@ -41,14 +67,14 @@ def _hit_plane(p: Plane, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     if p.extent is not None:
         rel = o - p.point
         for axis, half in zip((p.axis_u, p.axis_v), p.extent):
-            coord = np.float32(rel @ axis) + t * (d @ axis.astype(np.float32))
+            coord = np.float32(rel @ axis) + t * _dot(d, axis)
             ok &= np.abs(coord) <= half
     return np.where(ok, t, np.inf).astype(np.float32)
 
 
 def _hit_box(b: Box, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     ol = (b.rot.T @ (o - b.center)).astype(np.float32)
-    dl = d @ b.rot.astype(np.float32)                    # rows: box-frame directions
+    dl = _mat(d, b.rot)                                  # rows: box-frame directions
     h = b.half.astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / dl
@@ -79,8 +105,8 @@ def _hit_cylinder(c: Cylinder, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     for z_cap in (c.z_top, c.z_bottom):
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (z_cap - oz) / dz
-        x, y = ox + t * dx, oy + t * dy
-        ok = (t > EPS_M) & (x * x + y * y <= c.radius * c.radius)
+            x, y = ox + t * dx, oy + t * dy
+            ok = (t > EPS_M) & (x * x + y * y <= c.radius * c.radius)
         best = np.where(ok, np.minimum(best, t), best)
     return best.astype(np.float32)
 
@@ -122,7 +148,7 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
             if dist2 > sphere[1] ** 2:                      # origin outside the sphere
                 if d2 is None:
                     d2 = np.einsum("ij,ij->i", d, d)
-                proj = d @ rel
+                proj = _dot(d, rel)
                 near = (proj > 0) & (dist2 - proj * proj / d2 <= np.float32(sphere[1] ** 2 * 1.0001))
                 idx = np.flatnonzero(near)
                 if idx.size == 0:
@@ -145,17 +171,16 @@ def surface_coords(prim, points: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarr
     dn = dirs / np.sqrt(np.einsum("ij,ij->i", dirs, dirs))[:, None]
     if isinstance(prim, Plane):
         rel = points - prim.point.astype(np.float32)
-        return (rel @ prim.axis_u.astype(np.float32), rel @ prim.axis_v.astype(np.float32),
-                np.abs(dn @ prim.normal.astype(np.float32)))
+        return _dot(rel, prim.axis_u), _dot(rel, prim.axis_v), np.abs(_dot(dn, prim.normal))
     if isinstance(prim, Box):
         rot = prim.rot.astype(np.float32)
-        pl = (points - prim.center.astype(np.float32)) @ rot   # box frame
+        pl = _mat(points - prim.center.astype(np.float32), rot)   # box frame
         face = np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
         u = np.where(face == 0, pl[:, 1], pl[:, 0])
         v = np.where(face == 2, pl[:, 1] + 2 * prim.half[1], pl[:, 2])  # offset so faces differ
         normal_l = np.zeros_like(pl)
         normal_l[np.arange(len(pl)), face] = 1.0
-        cos = np.abs(np.sum((dn @ rot) * normal_l, axis=1))
+        cos = np.abs(np.sum(_mat(dn, rot) * normal_l, axis=1))
         return u, v, cos
     rel_x = points[:, 0] - np.float32(prim.center[0])
     rel_y = points[:, 1] - np.float32(prim.center[1])
@@ -195,7 +220,7 @@ def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids
 def render(scene: Scene, intr: Intrinsics, world_from_cam: np.ndarray, cam_pos: np.ndarray
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact depth Z (float32 HxW, +inf = nothing hit), albedo (float32 HxW), surface ids (int16 HxW)."""
-    dirs = camera_rays(intr) @ np.asarray(world_from_cam, np.float32).T
+    dirs = world_rays(intr, world_from_cam)
     t, ids = cast(scene, cam_pos, dirs)
     albedo = shade(scene, cam_pos, dirs, t, ids, 1.0 / intr.fx)
     shape = (intr.height, intr.width)

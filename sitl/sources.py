@@ -1,0 +1,162 @@
+"""Simulated depth and range sources over one shared world, for the daemon (real time) and replay.
+
+``SimWorld`` holds the scene, the vehicle's motion, the stereo camera and the LIDAR-Lite. The
+sources implement the companion's source protocol (``open()``, ``read(timeout_s)``, ``close()``):
+``SimDepthSource.read`` waits for the next frame time on ``clock`` and captures the camera at the
+vehicle's pose then; ``SimRangeSource.read`` does the same for the laser. Where the vehicle is comes
+from ``motion(t_s) -> VehicleState`` (default: a slow patrol of the scene) or from an external
+autopilot's telemetry (:class:`sitl.vehicle.TelemetryPose`, passed as ``pose``).
+
+The closed-loop scenarios (sitl.scenarios) do not use these: they step the same parts in simulated
+time. These are for running the real threaded daemon against the simulated world.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from companion.errors import SourceError
+from companion.frame import DepthFrame, Mount, RangeSample
+
+from .camera import StereoCamera
+from .lidar import LidarFaults, LidarLite, to_range_sample
+from .scene import Scene, get_scene
+from .vehicle import TelemetryPose, VehicleState
+
+# Where each built-in scene's patrol runs: (x0, x1, y, height) in NED metres.
+PATROLS = {"room": (0.0, 3.0, 0.0, 1.0), "corridor": (0.0, 15.0, 0.0, 1.2), "yard": (0.0, 8.0, 0.0, 1.5),
+           "screen": (1.0, 7.0, 0.0, 1.0)}
+
+
+def patrol_motion(scene_name: str, period_s: float = 30.0) -> Callable[[float], VehicleState]:
+    """A smooth back-and-forth along x at a fixed height (a pose function of time)."""
+    x0, x1, y, h = PATROLS.get(scene_name, (0.0, 2.0, 0.0, 1.0))
+    w = 2.0 * math.pi / period_s
+    amp, mid = (x1 - x0) / 2.0, (x1 + x0) / 2.0
+
+    def motion(t_s: float) -> VehicleState:
+        x = mid - amp * math.cos(w * t_s)
+        vx = amp * w * math.sin(w * t_s)
+        ax = amp * w * w * math.cos(w * t_s)
+        return VehicleState(t_s, (x, y, -h), (vx, 0.0, 0.0), 0.0, -math.atan2(ax, 9.80665), 0.0)
+    return motion
+
+
+class SimWorld:
+    """A scene, a vehicle pose over time, a stereo camera and a LIDAR-Lite, shared by the sources."""
+
+    def __init__(self, scene: str | Scene = "room", lux: float = 3.0, resolution: str = "640x360",
+                 camera_mount: Mount | None = None, lidar_mount: Mount | None = None,
+                 lidar_orientation: str = "down", lidar_faults: LidarFaults | None = None, seed: int = 0,
+                 motion: Callable[[float], VehicleState] | None = None, pose: TelemetryPose | None = None):
+        self.scene = get_scene(scene) if isinstance(scene, str) else scene
+        self.lux = float(lux)
+        self.camera = StereoCamera(self.scene, resolution, camera_mount or Mount(x_m=0.1))
+        self.lidar = LidarLite(self.scene, lidar_mount or Mount(z_m=0.05), lidar_orientation,
+                               lidar_faults or LidarFaults(), seed + 1)
+        self.motion = motion or patrol_motion(self.scene.name)
+        self.pose = pose
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self.camera_down: list[tuple[float, float]] = []   # scripted camera outages (t0, t1)
+
+    def state_at(self, t_s: float) -> VehicleState:
+        if self.pose is not None:
+            s = self.pose.state
+            if s is not None:
+                return s
+        return self.motion(t_s)
+
+    def capture(self, t_s: float, seq: int) -> DepthFrame | None:
+        if any(a <= t_s < b for a, b in self.camera_down):
+            return None
+        with self._lock:                                    # one rng, deterministic order per caller
+            return self.camera.capture(self.state_at(t_s), t_s, self.lux, self._rng, seq)
+
+    def laser(self, t_s: float):
+        with self._lock:
+            return self.lidar.measure(self.state_at(t_s), t_s)
+
+
+class _Paced:
+    """Waits on ``clock`` until the next sample time; returns False on timeout."""
+
+    def __init__(self, rate_hz: float, clock) -> None:
+        if not rate_hz > 0:
+            raise SourceError(f"simulated source rate {rate_hz!r} Hz: must be positive")
+        self.period_s = 1.0 / rate_hz
+        self.clock = clock
+        self.next_s: float | None = None
+        self.opened = False
+
+    def wait(self, timeout_s: float) -> float | None:
+        if not self.opened:
+            raise SourceError("simulated source read before open()")
+        now = self.clock()
+        if self.next_s is None:
+            self.next_s = now
+        wait_s = self.next_s - now
+        if wait_s > timeout_s:
+            time.sleep(max(timeout_s, 0.0))
+            return None
+        if wait_s > 0:
+            time.sleep(wait_s)
+        t = self.clock()
+        self.next_s = max(self.next_s + self.period_s, t)   # no burst to catch up after a stall
+        return t
+
+
+class SimDepthSource:
+    """Depth source over a SimWorld (source protocol)."""
+
+    name = "sim"
+
+    def __init__(self, world: SimWorld, fps: float = 15.0, clock=time.monotonic) -> None:
+        self.world = world
+        self._pace = _Paced(fps, clock)
+        self._seq = 0
+
+    def open(self) -> None:
+        self._pace.opened = True
+
+    def read(self, timeout_s: float) -> DepthFrame | None:
+        t = self._pace.wait(timeout_s)
+        if t is None:
+            return None
+        frame = self.world.capture(t, self._seq)
+        self._seq += 1
+        return frame
+
+    def close(self) -> None:
+        self._pace.opened = False
+
+
+class SimRangeSource:
+    """LIDAR-Lite source over a SimWorld: None on a NACK or outage (nothing read), else a RangeSample."""
+
+    name = "sim-lidarlite"
+
+    def __init__(self, world: SimWorld, rate_hz: float = 50.0, clock=time.monotonic, min_cm: int = 5,
+                 max_cm: int = 4000, sensor_id: int = 1) -> None:
+        self.world = world
+        self._pace = _Paced(rate_hz, clock)
+        self.min_cm, self.max_cm, self.sensor_id = min_cm, max_cm, sensor_id
+
+    def open(self) -> None:
+        self._pace.opened = True
+
+    def read(self, timeout_s: float) -> RangeSample | None:
+        t = self._pace.wait(timeout_s)
+        if t is None:
+            return None
+        reading = self.world.laser(t)
+        return to_range_sample(reading, self.min_cm, self.max_cm, self.world.lidar.orientation,
+                               self.sensor_id)
+
+    def close(self) -> None:
+        self._pace.opened = False

@@ -1,0 +1,117 @@
+"""The ray caster against analytic geometry, and the camera's conventions."""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.errors import DataError
+from companion.frame import Intrinsics, Mount
+from sitl.camera import HD720, RES_640x360, VGA, StereoCamera, intrinsics_for
+from sitl.raycast import cast, render
+from sitl.scene import get_scene, scene_from_dict
+from sitl.vehicle import BODY_FROM_OPTICAL, VehicleState, rot_zyx
+
+SMALL = Intrinsics(80.0, 80.0, 80.0, 45.0, 160, 90, 0.12)  # pixel (45, 80) is on the axis
+
+
+def _scene(*prims, background=0.0):
+    return scene_from_dict({"name": "t", "background": background, "primitive": list(prims)})
+
+
+def _rays(intr):
+    u, v = np.meshgrid((np.arange(intr.width) - intr.cx) / intr.fx, (np.arange(intr.height) - intr.cy) / intr.fy)
+    return u, v
+
+
+def test_plane_depth_is_z_from_a_tilted_pose():
+    # Wall x = 5; camera at x = 1 yawed 30 degrees right: a ray's Z is independent of the pixel
+    # only through the pose, so compare with the closed form Z = (5 - 1) / (d_world . x).
+    scene = _scene({"kind": "plane", "point": [5, 0, 0], "normal": [-1, 0, 0]})
+    yaw = math.radians(30)
+    r = rot_zyx(0, 0, yaw) @ BODY_FROM_OPTICAL
+    z, _, ids = render(scene, SMALL, r, np.array([1.0, 0.5, -1.0]))
+    u, v = _rays(SMALL)
+    dx = r[0, 0] * u + r[0, 1] * v + r[0, 2]               # world x component of ray (u, v, 1)
+    expect = np.where(dx > 0, 4.0 / np.where(dx > 0, dx, 1), np.inf)
+    finite = np.isfinite(expect)
+    assert finite.mean() > 0.9
+    np.testing.assert_allclose(z[finite], expect[finite], rtol=1e-5)
+    assert np.all(ids[finite] == 0)
+    # Centre pixel looks along the optical axis: Z = 4 / cos(30 deg).
+    assert z[45, 80] == pytest.approx(4.0 / math.cos(yaw), rel=1e-3)
+
+
+def test_box_distances_from_known_poses():
+    scene = _scene({"kind": "box", "center": [6, 0, -1], "size": [2, 2, 2]})
+    # Straight at the near face (x = 5) from x = 0: range 5 along +x.
+    t, ids = cast(scene, np.array([0.0, 0.0, -1.0]), np.array([[1, 0, 0], [0, 1, 0], [1, 0.1, 0]], np.float32))
+    assert t[0] == pytest.approx(5.0, abs=1e-4) and ids[0] == 0
+    assert math.isinf(t[1]) and ids[1] == -1
+    assert t[2] == pytest.approx(5.0, abs=1e-4)             # x = 5 reached at t = 5 (y = 0.5, inside face)
+    # From the side (y = -4) toward +y: the face y = -1 at range 3; diagonal corner ray misses.
+    t2, _ = cast(scene, np.array([6.0, -4.0, -1.0]), np.array([[0, 1, 0], [0.6, 0.8, 0]], np.float32))
+    assert t2[0] == pytest.approx(3.0, abs=1e-4)
+    # The 0.6/0.8 ray reaches y = -1 at t = 3.75, x = 8.25: beyond the face (x <= 7) -> miss.
+    assert math.isinf(t2[1])
+    # A yawed box (45 deg): the near edge of a 2x2 box is sqrt(2) from its centre.
+    rot = _scene({"kind": "box", "center": [6, 0, -1], "size": [2, 2, 2], "yaw_deg": 45})
+    t3, _ = cast(rot, np.array([0.0, 0.0, -1.0]), np.array([[1, 0, 0]], np.float32))
+    assert t3[0] == pytest.approx(6.0 - math.sqrt(2.0), abs=1e-4)
+
+
+def test_cylinder_and_nearest_surface_wins():
+    scene = _scene({"kind": "plane", "point": [10, 0, 0], "normal": [-1, 0, 0]},
+                   {"kind": "cylinder", "center": [4, 0], "radius": 0.5, "z_top": -3, "z_bottom": 0})
+    t, ids = cast(scene, np.array([0.0, 0.0, -1.0]),
+                  np.array([[1, 0, 0], [1, 0.2, 0], [0, 0, -1]], np.float32))
+    assert t[0] == pytest.approx(3.5, abs=1e-4) and ids[0] == 1
+    # Ray (1, 0.2): distance from the axis point (4, 0) is 4*0.2/sqrt(1.04) = 0.784 > 0.5 -> wall.
+    assert t[1] == pytest.approx(10.0, abs=1e-3) and ids[1] == 0
+    # Looking up from inside the cylinder's footprint? No: origin outside; straight up hits nothing.
+    assert ids[2] == -1
+    top = cast(scene, np.array([4.0, 0.0, -5.0]), np.array([[0, 0, 1]], np.float32))[0][0]
+    assert top == pytest.approx(2.0, abs=1e-4)              # the cap at z = -3 from z = -5
+
+
+def test_camera_truth_and_conventions_in_room():
+    cam = StereoCamera(get_scene("screen"), SMALL)
+    state = VehicleState(0.0, (8.0 - 3.0, 0.0, -1.0))      # vehicle centre 3 m from the screen
+    frame = cam.capture(state, 1.0, 300.0, np.random.default_rng(0))
+    # The default mount is zero, so the screen is exactly 3 m from the camera.
+    assert frame.truth_m[45, 80] == pytest.approx(3.0, abs=1e-3)
+    d = frame.depth_m
+    assert d.dtype == np.float32 and d.shape == (90, 160)
+    assert np.all(np.isnan(d) | np.isinf(d) | ((d >= 0.3) & (d <= 20.0)))
+    centre = d[40:49, 75:84]
+    assert np.isfinite(centre).mean() > 0.5
+    assert np.nanmedian(np.where(np.isfinite(centre), centre, np.nan)) == pytest.approx(3.0, rel=0.08)
+    assert frame.left_grey.dtype == np.uint8 and frame.right_grey.shape == (90, 160)
+
+
+def test_intrinsics_table():
+    assert VGA.fx == 264.0 and HD720.fx == 528.0
+    assert RES_640x360.fx == pytest.approx(264.0) and RES_640x360.width == 640
+    assert intrinsics_for("320x180").fx == pytest.approx(132.0)
+    with pytest.raises(Exception):
+        intrinsics_for("big")
+
+
+def test_scene_file_errors_name_the_field():
+    with pytest.raises(DataError, match="radius"):
+        scene_from_dict({"primitive": [{"kind": "cylinder", "center": [0, 0], "radius": -1}]})
+    with pytest.raises(DataError, match="unknown"):
+        scene_from_dict({"primitive": [{"kind": "cone"}]})
+    with pytest.raises(DataError, match="not a built-in"):
+        get_scene("nowhere")
+
+
+def test_mount_offset_moves_the_camera():
+    scene = _scene({"kind": "plane", "point": [5, 0, 0], "normal": [-1, 0, 0]})
+    cam = StereoCamera(scene, SMALL, Mount(x_m=0.5))
+    truth, *_ = cam.render(VehicleState(0.0, (0.0, 0.0, -1.0)))
+    assert truth[45, 80] == pytest.approx(4.5, abs=1e-4)
+    # Pitched up 10 degrees (mount), the centre ray hits the wall at 4.5 / cos(10 deg).
+    cam2 = StereoCamera(scene, SMALL, Mount(pitch_deg=10.0))
+    truth2, *_ = cam2.render(VehicleState(0.0, (0.0, 0.0, -1.0)))
+    assert truth2[45, 80] == pytest.approx(5.0 / math.cos(math.radians(10)), rel=1e-3)
