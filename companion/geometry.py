@@ -1,0 +1,419 @@
+"""Obstacle geometry: a depth image becomes the 72 distances of OBSTACLE_DISTANCE.
+
+A pure function of (depth frame, camera intrinsics, camera mount, vehicle
+roll/pitch at capture time). Frames and formulas (docs/geometry.md has the
+derivations):
+
+- Pixel (u, v) with optical-axis depth Z is the point
+  ``Z * ((u - cx)/fx, (v - cy)/fy, 1)`` in the camera optical frame
+  (x right, y down, z forward), i.e. ``Z * (1, a_u, b_v)`` in camera FRD.
+- The mount rotates it into body FRD: ``R_mount = Rz(yaw) Ry(pitch) Rx(roll)``.
+- The vehicle's roll and pitch level it: ``R_level = Ry(pitch) Rx(roll)``.
+  The levelled frame keeps the vehicle's heading (x forward, y right) but its
+  z is straight down, so "height" means height above or below the camera.
+- bearing = atan2(y, x) of the levelled point (clockwise, 0 = ahead);
+  horizontal range = hypot(x, y); height = -z (up positive).
+
+Obstacle points are selected by a height band in the levelled frame
+(``band_low_m .. band_high_m`` relative to the camera), never by image row.
+Each element is the minimum horizontal range over *all* its points.
+
+Values follow docs/autopilot-contract.md exactly:
+  65535            not observed (fewer than ``min_points`` informative pixels,
+                   or outside every camera's field of view)
+  max_distance + 1 observed and free
+  min..max         the nearest obstacle, too-close returns clamped to min; never 0
+
+Per-pixel classification (Z = depth_m):
+  Z > 0 finite, range <= max, height in band   obstacle at that range
+  Z = -inf (ZED "too close")                   obstacle at min_distance
+  Z > 0 beyond max or Z = +inf, and the ray's
+  height at range = max_distance is in band    free evidence (max + 1)
+  anything else (NaN, 0, negative, floor or
+  ceiling points, excluded pixels)             ignored: says nothing
+A sector with at least ``min_points`` obstacle-or-free pixels is observed.
+
+Speed: everything that depends only on (intrinsics, mount, roll, pitch,
+layout, band) is a cached per-pixel table; the per-frame work is a dozen
+vectorised float32 operations and one ``np.bincount`` over (sector, cm)
+keys, which gives the exact per-sector minimum in whole centimetres without
+``np.minimum.at``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import ObstacleConfig
+from .errors import ConfigError, SourceError
+from .frame import Intrinsics, Mount
+
+__all__ = [
+    "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
+    "merge_distances", "camera_span_deg", "band_loop_distances_cm", "band_loop_layout",
+    "clear_cache",
+]
+
+UNKNOWN_CM = 65535           # UINT16_MAX: not observed
+COUNT = 72                   # OBSTACLE_DISTANCE always carries 72 elements
+PX4_INCREMENT_DEG = 5.0      # PX4's internal bin size; see the contract
+
+
+@dataclass(frozen=True)
+class SectorLayout:
+    """Where the 72 elements point, in body FRD, clockwise, 0 = straight ahead.
+
+    Element j is centred at ``angle_offset_deg + j * increment_deg`` and covers
+    ``[centre - increment/2, centre + increment/2)``.
+    """
+
+    kind: str                 # 'fov' or 'px4'
+    increment_deg: float
+    angle_offset_deg: float   # centre of element 0
+    count: int = COUNT
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("fov", "px4"):
+            raise ValueError(f"SectorLayout kind {self.kind!r}: must be 'fov' or 'px4'")
+        if self.count != COUNT:
+            raise ValueError(f"SectorLayout count {self.count}: OBSTACLE_DISTANCE has {COUNT} elements")
+        if not (math.isfinite(self.increment_deg) and self.increment_deg > 0.0
+                and self.increment_deg * self.count <= 360.0 + 1e-9):
+            raise ValueError(f"SectorLayout increment_deg {self.increment_deg!r}: must be > 0 and "
+                             f"cover at most 360 degrees in {self.count} elements")
+        if not math.isfinite(self.angle_offset_deg):
+            raise ValueError("SectorLayout angle_offset_deg must be finite")
+
+    @property
+    def start_deg(self) -> float:
+        """Left edge of element 0."""
+        return self.angle_offset_deg - self.increment_deg / 2.0
+
+    def centres_deg(self) -> np.ndarray:
+        """float64[72]: centre bearing of each element, wrapped to (-180, 180]."""
+        return _wrap180(self.angle_offset_deg + self.increment_deg * np.arange(self.count))
+
+    def element_of(self, bearing_deg) -> np.ndarray:
+        """int[...]: element index of each bearing, -1 where outside the layout."""
+        rel = np.mod(np.asarray(bearing_deg, dtype=np.float64) - self.start_deg, 360.0)
+        idx = np.floor(rel / self.increment_deg).astype(np.int64)
+        if self.kind == "px4":
+            return idx % self.count
+        return np.where(idx < self.count, idx, -1)
+
+
+def _wrap180(deg):
+    """Wrap degrees to (-180, 180]."""
+    return 180.0 - np.mod(180.0 - np.asarray(deg, dtype=np.float64), 360.0)
+
+
+# --- rotations (FRD, right-handed, positive angles as in companion/frame.py) ---------
+def _rx(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _mount_matrix(mount: Mount) -> np.ndarray:
+    """Body-from-camera-FRD rotation: yaw, then pitch, then roll."""
+    return (_rz(math.radians(mount.yaw_deg)) @ _ry(math.radians(mount.pitch_deg))
+            @ _rx(math.radians(mount.roll_deg)))
+
+
+def _level_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """Levelled-from-body rotation (the attitude without its yaw)."""
+    return _ry(pitch_rad) @ _rx(roll_rad)
+
+
+# --- layouts ---------------------------------------------------------------------------
+def camera_span_deg(intrinsics: Intrinsics, mount: Mount) -> tuple[float, float]:
+    """(left, right) body-frame bearing of the image's outer pixel edges, degrees.
+
+    Taken along the principal row (v = cy) with the vehicle level; ``right -
+    left`` equals ``intrinsics.hfov_deg`` for a centred principal point and a
+    level camera. ``left`` is wrapped to (-180, 180]; ``right > left``.
+    """
+    r = _mount_matrix(mount)
+    bearings = []
+    for u in (-0.5, intrinsics.width - 0.5):
+        d = r @ np.array([1.0, (u - intrinsics.cx) / intrinsics.fx, 0.0])
+        bearings.append(math.degrees(math.atan2(d[1], d[0])))
+    left = float(_wrap180(bearings[0]))
+    width = (bearings[1] - bearings[0]) % 360.0
+    return left, left + width
+
+
+def _covering_arc(arcs: list[tuple[float, float]]) -> tuple[float, float]:
+    """Smallest arc (start, width) that covers every (start, width) arc on the circle."""
+    best = None
+    for s, _ in arcs:
+        extent = max(((s2 - s) % 360.0) + w2 for s2, w2 in arcs)
+        if best is None or extent < best[1]:
+            best = (s, extent)
+    start, width = best
+    return (start, 360.0) if width >= 360.0 else (start, width)
+
+
+def make_layout(kind: str, cameras: list[tuple[Intrinsics, Mount]]) -> SectorLayout:
+    """The element layout for one message covering all ``cameras``.
+
+    ``fov``: 72 elements spread over the cameras' combined horizontal field of
+    view (finest resolution; for ArduPilot). ``increment = span / 72`` and
+    ``angle_offset`` is the centre of element 0 (not the left edge).
+    ``px4``: 5-degree elements centred on multiples of 5 degrees, element 0
+    straight ahead, full 360 degrees (65535 outside the cameras' view).
+    """
+    if kind not in ("fov", "px4"):
+        raise ConfigError(f"obstacle layout {kind!r}: must be 'fov' or 'px4' "
+                          "(resolve 'auto' from the autopilot first)")
+    if kind == "px4":
+        return SectorLayout("px4", PX4_INCREMENT_DEG, 0.0)
+    if not cameras:
+        raise ConfigError("obstacle layout 'fov' needs at least one camera")
+    arcs = []
+    for intr, mount in cameras:
+        left, right = camera_span_deg(intr, mount)
+        arcs.append((left, right - left))
+    start, width = _covering_arc(arcs)
+    inc = width / COUNT
+    return SectorLayout("fov", inc, float(_wrap180(start + inc / 2.0)))
+
+
+def resolve_layout_kind(configured: str, autopilot: str | None) -> str:
+    """'fov' or 'px4' from the config value ('auto'|'fov'|'px4') and the autopilot kind.
+
+    'auto' picks 'px4' for PX4 (its reader mishandles increments under 5
+    degrees in BODY_FRD) and 'fov' for ArduPilot or an autopilot not yet heard.
+    """
+    if configured in ("fov", "px4"):
+        return configured
+    if configured != "auto":
+        raise ConfigError(f"config key 'obstacle.layout' = {configured!r}: must be auto, fov or px4")
+    return "px4" if autopilot == "px4" else "fov"
+
+
+# --- cached per-pixel tables -------------------------------------------------------------
+@dataclass(frozen=True)
+class _Tables:
+    base: np.ndarray       # float32 HxW: (row + 1) * nbins - min_cm; rows 0 and 73 are outside
+    k100: np.ndarray       # float32 HxW: horizontal cm per metre of Z
+    up: np.ndarray         # float32 HxW: height (m, up) per metre of Z
+    free_ok: np.ndarray    # uint8 HxW, 255 = the ray stays inside the band out to max_distance
+    nbins: int             # bins per row: min..max cm, max + 1 (free), one uncounted dump bin
+
+
+_CACHE: "OrderedDict[tuple, _Tables]" = OrderedDict()
+_CACHE_SIZE = 8
+_ROWS = COUNT + 2          # row 0: left of the layout, rows 1..72: elements, row 73: right of it
+
+
+def clear_cache() -> None:
+    """Forget the cached per-pixel tables (tests; a changed calibration)."""
+    _CACHE.clear()
+
+
+def _below(x: float) -> float:
+    """The largest float32 below ``x`` (cv2.inRange bounds are inclusive)."""
+    return float(np.nextafter(np.float32(x), np.float32(-np.inf)))
+
+
+def _outer(row_coef: np.ndarray, col_coef: np.ndarray) -> np.ndarray:
+    """float32 HxW ``row_coef[v] + col_coef[u]``."""
+    return np.add.outer(row_coef.astype(np.float32), col_coef.astype(np.float32))
+
+
+def _tables(intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
+            layout: SectorLayout, cfg: ObstacleConfig) -> _Tables:
+    key = (intr, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
+           cfg.min_distance_cm, cfg.max_distance_cm)
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+        return hit
+    # Rotate the levelled frame so the layout's middle is straight ahead: atan2 in
+    # (-180, 180] then needs no wrap-around, and f = bearing / increment + 36 is the
+    # fractional element index (inside the layout iff 0 <= f < 72).
+    mid_deg = layout.start_deg + layout.increment_deg * layout.count / 2.0
+    m = _rz(-math.radians(mid_deg)) @ _level_matrix(roll_rad, pitch_rad) @ _mount_matrix(mount)
+    # The levelled direction per metre of Z is m @ (1, a_u, b_v): each component is an
+    # outer sum of a row term and a column term (exact; no per-pixel matrix product).
+    a = (np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx
+    b = (np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy
+    x100 = _outer(100.0 * m[0, 2] * b, 100.0 * (m[0, 0] + m[0, 1] * a))
+    y100 = _outer(100.0 * m[1, 2] * b, 100.0 * (m[1, 0] + m[1, 1] * a))
+    up = _outer(-m[2, 2] * b, -(m[2, 0] + m[2, 1] * a))
+    k100 = cv2.magnitude(x100, y100)
+    f = np.arctan2(y100, x100)
+    f = cv2.addWeighted(f, math.degrees(1.0) / layout.increment_deg, f, 0.0, layout.count / 2.0)
+    if layout.kind == "px4":  # full circle: a bearing exactly 180 degrees from mid is element 0
+        cv2.subtract(f, float(layout.count), dst=f, mask=cv2.compare(f, float(layout.count), cv2.CMP_GE))
+    row = np.floor(f)
+    row = cv2.min(cv2.max(row, -1.0), float(COUNT))   # -1 and 72: outside, left and right
+    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 3
+    base = cv2.addWeighted(row, float(nbins), row, 0.0, float(nbins - cfg.min_distance_cm))
+    # Free evidence: the ray stays inside the band out to the farthest range that
+    # is still reported as an obstacle, i.e. its slope (m per cm of range) lies in
+    # [low, high] / (max + 1). The band holds 0 (the camera), so every closer point
+    # of such a ray is in the band too: shortening its depth turns free evidence
+    # into an obstacle, never into nothing. The 1e-5 margin absorbs float32 rounding.
+    slope = cv2.divide(up, k100)
+    shrink = (1.0 - 1e-5) / (cfg.max_distance_cm + 1)
+    free_ok = cv2.inRange(slope, cfg.band_low_m * shrink, cfg.band_high_m * shrink)
+    free_ok &= cv2.compare(k100, 0.0, cv2.CMP_GT)     # cv2.divide gives 0 for a vertical ray
+    tables = _Tables(base, k100, up, free_ok, nbins)
+    for arr in (base, k100, up, free_ok):
+        arr.setflags(write=False)
+    _CACHE[key] = tables
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return tables
+
+
+def _check_inputs(depth_m: np.ndarray, intr: Intrinsics, exclude_mask) -> np.ndarray:
+    if not isinstance(depth_m, np.ndarray) or depth_m.ndim != 2:
+        raise SourceError(f"depth_m must be a 2-D array, got {type(depth_m).__name__} "
+                          f"{getattr(depth_m, 'shape', '')}")
+    if depth_m.shape != (intr.height, intr.width):
+        raise SourceError(f"depth_m shape {depth_m.shape} does not match intrinsics "
+                          f"{intr.height}x{intr.width}")
+    if depth_m.dtype != np.float32 and not np.issubdtype(depth_m.dtype, np.floating):
+        raise SourceError(f"depth_m dtype {depth_m.dtype}: expected float32 metres")
+    if exclude_mask is not None:
+        if not isinstance(exclude_mask, np.ndarray) or exclude_mask.shape != depth_m.shape:
+            raise SourceError(f"exclude_mask shape {getattr(exclude_mask, 'shape', None)} does not "
+                              f"match depth {depth_m.shape}")
+        if exclude_mask.dtype != np.bool_:
+            raise SourceError(f"exclude_mask dtype {exclude_mask.dtype}: expected bool")
+    return np.ascontiguousarray(depth_m, dtype=np.float32)
+
+
+def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mount,
+                          roll_rad: float, pitch_rad: float, layout: SectorLayout,
+                          cfg: ObstacleConfig, exclude_mask: np.ndarray | None = None) -> np.ndarray:
+    """The 72 OBSTACLE_DISTANCE values for one camera's depth image.
+
+    depth_m: float32 HxW, Z along the optical axis in metres (NaN invalid,
+        -inf too close, +inf too far; 0 and negatives are invalid).
+    intrinsics, mount: the camera; HxW must match the intrinsics.
+    roll_rad, pitch_rad: vehicle attitude at capture time (MAVLink ATTITUDE).
+    layout: from :func:`make_layout`; elements outside this camera's view are 65535.
+    cfg: min/max distance (cm), height band (m), min_points.
+    exclude_mask: optional bool HxW, True = drop the pixel (e.g. ground from fusion).
+    Returns uint16[72]: values in [min, max] ∪ {max + 1, 65535}.
+
+    Example::
+
+        layout = make_layout("fov", [(intr, mount)])
+        d = obstacle_distances_cm(depth_m, intr, mount, att.roll_rad, att.pitch_rad, layout, cfg)
+    """
+    z = _check_inputs(depth_m, intrinsics, exclude_mask)
+    t = _tables(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
+    lo_cm, free_cm = float(cfg.min_distance_cm), float(cfg.max_distance_cm + 1)
+    # cv2 does the elementwise work (2-4x faster than numpy here); NaN fails every
+    # comparison, so invalid pixels drop out without a separate mask.
+    r_cm = cv2.multiply(z, t.k100)          # horizontal range, cm
+    h_m = cv2.multiply(z, t.up)             # height above the camera, m, up positive
+    take = cv2.inRange(h_m, cfg.band_low_m, cfg.band_high_m)
+    # 0 < range and floor(range) <= max: an obstacle (Z <= 0 gives range <= 0: invalid)
+    take &= cv2.inRange(r_cm, float(np.finfo(np.float32).tiny), _below(free_cm))
+    take |= cv2.compare(r_cm, free_cm, cv2.CMP_GE) & t.free_ok   # beyond max or +inf: free
+    take |= cv2.compare(z, -math.inf, cv2.CMP_EQ)                 # -inf: too close
+    if exclude_mask is not None:
+        take &= cv2.compare(exclude_mask.view(np.uint8), 0, cv2.CMP_EQ)
+    v = np.clip(r_cm, lo_cm, free_cm)       # too close -> min, free (+inf too) -> max + 1
+    np.floor(v, out=v)                      # whole cm, rounded toward the vehicle
+    v = cv2.add(v, t.base)                  # (row + 1) * nbins + (cm - min), exact in float32
+    keys = np.full(v.shape, float(t.nbins - 1), dtype=np.float32)   # row 0's dump bin
+    cv2.copyTo(v, take, keys)
+    counts = np.bincount(keys.astype(np.intp).ravel(), minlength=_ROWS * t.nbins)
+    counts = counts.reshape(_ROWS, t.nbins)[1:COUNT + 1, :-1]
+    n = counts.sum(axis=1)
+    first = np.argmax(counts > 0, axis=1)
+    out = np.where(n >= cfg.min_points, first + cfg.min_distance_cm, UNKNOWN_CM)
+    return out.astype(np.uint16)
+
+
+def merge_distances(arrays: list[np.ndarray], cfg: ObstacleConfig) -> np.ndarray:
+    """One message from several cameras' uint16[72] arrays in the same layout.
+
+    Per element: the nearest obstacle any camera sees; else free if any camera
+    observed it free; else 65535. With the contract's values (obstacle <= max
+    < max + 1 < 65535) that is exactly the element-wise minimum.
+    """
+    if not arrays:
+        return np.full(COUNT, UNKNOWN_CM, dtype=np.uint16)
+    stack = np.stack([np.asarray(a) for a in arrays])
+    if stack.shape[1:] != (COUNT,):
+        raise ValueError(f"merge_distances: arrays must be [{COUNT}], got {stack.shape[1:]}")
+    ok = (((stack >= cfg.min_distance_cm) & (stack <= cfg.max_distance_cm + 1))
+          | (stack == UNKNOWN_CM))
+    if not ok.all():
+        bad = stack[~ok][0]
+        raise ValueError(f"merge_distances: value {int(bad)} is not a contract value "
+                         f"([{cfg.min_distance_cm}, {cfg.max_distance_cm}], max + 1 or 65535)")
+    return stack.min(axis=0).astype(np.uint16)
+
+
+# --- the method we do NOT use ------------------------------------------------------------
+def band_loop_layout(intrinsics: Intrinsics, mount: Mount = Mount()) -> SectorLayout:
+    """The layout the common companion script sends: ``angle_offset`` at the LEFT EDGE.
+
+    ``angle_offset = yaw - hfov/2`` and ``increment_f = hfov/72`` (the known
+    half-element error). For benchmarks only.
+    """
+    hfov = intrinsics.hfov_deg
+    return SectorLayout("fov", hfov / COUNT, mount.yaw_deg - hfov / 2.0)
+
+
+def band_loop_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, pitch_rad: float,
+                           cfg: ObstacleConfig, rows: int = 10,
+                           line_height_ratio: float = 0.5) -> np.ndarray:
+    """The common companion-script shortcut — the method this project does NOT use.
+
+    A faithful reimplementation of the widely copied ``distances_from_depth_image``
+    loop (e.g. ArduPilot's d4xx_to_mavlink.py) for issue 7's benchmark:
+    element i reads ONE pixel column ``int(i * W / 72)`` (a linear pixel-to-angle
+    map), takes the minimum raw depth Z (optical-axis depth, not horizontal
+    range) over a ``rows``-tall band around one image row, shifted by
+    ``sin(pitch/2) / sin(vfov/2) * H`` for pitch, in a Python loop; values
+    strictly inside (min, max) become cm, everything else 65535 — so free
+    space is reported as unknown, which blocks PX4. Pair with
+    :func:`band_loop_layout` for the angles it claims.
+
+    Its faults: 71/72 of the columns are never looked at; a pitched vehicle sees
+    the floor once the band moves onto it; a low obstacle under the band is
+    missed; NaN poisons a whole element (np.min of NaN is NaN, which then fails
+    the range test and reads as unknown).
+    Returns uint16[72].
+    """
+    h, w = depth_m.shape
+    out = np.full(COUNT, UNKNOWN_CM, dtype=np.uint16)
+    centre = h * line_height_ratio
+    centre += math.sin(pitch_rad / 2.0) / math.sin(math.radians(intrinsics.vfov_deg) / 2.0) * h
+    centre = max(0.0, min(centre, float(h)))
+    upper = min(float(h), max(1.0, centre + rows / 2.0))
+    lower = min(float(h - 1), max(0.0, centre - rows / 2.0))
+    min_m, max_m = cfg.min_distance_cm / 100.0, cfg.max_distance_cm / 100.0
+    step = w / COUNT
+    for i in range(COUNT):
+        column = depth_m[int(lower):int(upper), int(i * step)]
+        if column.size == 0:
+            continue
+        dist_m = float(np.min(column))
+        if min_m < dist_m < max_m:
+            out[i] = int(dist_m * 100)
+    return out

@@ -1,0 +1,399 @@
+"""Obstacle geometry against hand-worked scenes.
+
+Each scene is rendered here from its own analytic description: the levelled
+ray of a pixel is written out by hand for the one rotation a test uses (from
+the conventions in companion/frame.py), the depth is where that ray meets a
+plane, and the expected distance per element comes from plane geometry — not
+from the code under test.
+
+Camera: 640x360, fx = fy = 264 px (a ZED 2 at HD720 scaled by 0.5), principal
+point in the centre: hfov = 2 atan(320/264) = 100.97 degrees.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion import geometry
+from companion.config import ObstacleConfig
+from companion.errors import ConfigError, SourceError
+from companion.frame import Intrinsics, Mount
+
+INTR = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
+CFG = ObstacleConfig()                    # min 30 cm, max 2000 cm, band -0.3..1.0 m, 20 points
+FREE = CFG.max_distance_cm + 1
+UNKNOWN = 65535
+HFOV_DEG = math.degrees(2 * math.atan(320 / 264))
+
+
+def pixel_ab(intr: Intrinsics = INTR):
+    """a = (u - cx)/fx per column, b = (v - cy)/fy per row, as HxW grids."""
+    a = (np.arange(intr.width) - intr.cx) / intr.fx
+    b = (np.arange(intr.height) - intr.cy) / intr.fy
+    return np.meshgrid(a, b)
+
+
+def rays_level():
+    """Zero mount, zero attitude: the levelled ray per metre of Z is (1, a, b)."""
+    a, b = pixel_ab()
+    return np.ones_like(a), a, b
+
+
+def rays_pitched(pitch_rad: float):
+    """Vehicle pitch only: Ry(pitch) (1, a, b) = (cos p + b sin p, a, -sin p + b cos p)."""
+    a, b = pixel_ab()
+    c, s = math.cos(pitch_rad), math.sin(pitch_rad)
+    return c + s * b, a, -s + c * b
+
+
+def rays_rolled(roll_rad: float):
+    """Vehicle roll only: Rx(roll) (1, a, b) = (1, a cos r - b sin r, a sin r + b cos r)."""
+    a, b = pixel_ab()
+    c, s = math.cos(roll_rad), math.sin(roll_rad)
+    return np.ones_like(a), c * a - s * b, s * a + c * b
+
+
+def rays_yawed(yaw_deg: float):
+    """Mount yaw only: Rz(yaw) (1, a, b) = (cos y - a sin y, sin y + a cos y, b)."""
+    a, b = pixel_ab()
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    return c - s * a, s + c * a, b
+
+
+def hit_vertical_plane(rays, nx: float, ny: float, d_m: float) -> np.ndarray:
+    """Depth Z where each ray meets the vertical plane nx*x + ny*y = d (NaN if never)."""
+    x, y, _ = rays
+    den = nx * x + ny * y
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(den > 1e-9, d_m / den, np.nan)
+    return z
+
+
+def hit_floor(rays, below_m: float) -> np.ndarray:
+    """Depth where each ray meets the floor ``below_m`` under the camera (+inf: above horizon)."""
+    _, _, down = rays
+    with np.errstate(divide="ignore"):
+        return np.where(down > 0, below_m / np.where(down > 0, down, 1.0), np.inf)
+
+
+def element_edges_deg(layout: geometry.SectorLayout, j: int) -> tuple[float, float]:
+    lo = layout.start_deg + j * layout.increment_deg
+    return lo, lo + layout.increment_deg
+
+
+def run(depth, roll=0.0, pitch=0.0, mount=Mount(), layout=None, cfg=CFG, exclude=None):
+    layout = layout or geometry.make_layout("fov", [(INTR, mount)])
+    return geometry.obstacle_distances_cm(depth.astype(np.float32), INTR, mount, roll, pitch, layout,
+                                          cfg, exclude_mask=exclude)
+
+
+# --- a wall at a known distance and bearing ---------------------------------------------------
+def test_wall_three_metres_rotated_thirty_degrees_gives_plane_geometry_per_element():
+    # Wall whose nearest point is 3 m away at bearing +30 degrees: cos30 x + sin30 y = 3.
+    # Along bearing t its horizontal range is 3 / cos(t - 30); over one element the
+    # minimum is at the bearing of the element closest to 30 degrees.
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    n = (math.cos(math.radians(30)), math.sin(math.radians(30)))
+    depth = hit_vertical_plane(rays_level(), n[0], n[1], 3.0)
+    got = run(depth, layout=layout)
+    assert (got != UNKNOWN).all(), "the wall fills the view: every element is observed"
+    for j in range(72):
+        lo, hi = element_edges_deg(layout, j)
+        nearest = min(max(30.0, lo), hi)
+        off = math.radians(abs(nearest - 30.0))
+        expected = math.floor(300.0 / math.cos(off))
+        # Pixels sample the element at most 1/fx rad apart: the sampled minimum can be
+        # above the continuous one by r*tan(off)/fx; float32 can floor 1 cm low.
+        slack = math.ceil(300.0 / math.cos(off) * math.tan(off) / INTR.fx) + 1
+        assert expected - 1 <= got[j] <= expected + slack, (j, lo, hi, got[j], expected)
+    j30 = int(layout.element_of(30.0))
+    assert got[j30] in (299, 300)
+    assert got.min() == got[j30]
+
+
+def test_fronto_parallel_wall_reports_horizontal_range_not_optical_depth():
+    # Z = 3 on every pixel of a wall square to the optical axis; the horizontal range
+    # along bearing t is 3 / cos t, so the outermost element is far beyond 300 cm.
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    got = run(np.full((360, 640), 3.0), layout=layout)
+    lo, hi = element_edges_deg(layout, 71)
+    expected = math.floor(300 / math.cos(math.radians(lo)))   # lo is the edge nearer 0
+    assert expected > 450
+    assert expected - 1 <= got[71] <= expected + 3
+    assert got[35] in (299, 300) and got[36] in (299, 300)
+
+
+def test_every_element_of_the_fov_layout_is_covered_by_pixels():
+    got = run(np.full((360, 640), 5.0))
+    assert (got != UNKNOWN).all()
+
+
+# --- a pitched vehicle over a floor ----------------------------------------------------------
+@pytest.mark.parametrize("pitch_deg", [-10.0, -15.0, -20.0])
+def test_pitched_vehicle_does_not_see_the_floor_as_an_obstacle(pitch_deg):
+    pitch = math.radians(pitch_deg)
+    depth = hit_floor(rays_pitched(pitch), below_m=1.0)   # camera 1 m above the floor
+    got = run(depth, pitch=pitch)
+    assert np.isin(got, (FREE, UNKNOWN)).all(), got
+    # Rays just above the horizon (+inf, too far) and floor points beyond 20 m prove the
+    # band is clear: the view is observed free, not merely unknown. Pitched down, the
+    # horizon's rays span a narrower bearing than the image's bottom corners, so the
+    # outermost elements may see only floor: those stay unknown, never free.
+    centres = geometry.make_layout("fov", [(INTR, Mount())]).centres_deg()
+    assert (got[np.abs(centres) < 40] == FREE).all(), got
+
+
+def _floor_with_low_box(rays, below_m, x0, x1, half_width, box_height):
+    """Floor plus a box on it: front face x = x0, top at (below_m - box_height) under the camera."""
+    x, y, down = rays
+    depth = hit_floor(rays, below_m)
+    top_down = below_m - box_height
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_front = np.where(x > 0, x0 / x, np.nan)
+        on_front = (np.abs(z_front * y) <= half_width) & (z_front * down >= top_down) & (z_front * down <= below_m)
+        z_top = np.where(down > 0, top_down / down, np.nan)
+        on_top = (np.abs(z_top * y) <= half_width) & (z_top * x >= x0) & (z_top * x <= x1)
+    depth = np.where(on_front, np.fmin(depth, z_front), depth)
+    depth = np.where(on_top, np.fmin(depth, z_top), depth)
+    return depth
+
+
+@pytest.mark.parametrize("pitch_deg", [-10.0, -20.0])
+def test_pitched_vehicle_still_sees_a_low_box_inside_the_band(pitch_deg):
+    # Camera 1 m up; a box 0.8 m tall (top 0.2 m below the camera, inside the
+    # band's -0.3 m) whose front face is 2.5 m ahead and 1 m wide.
+    pitch = math.radians(pitch_deg)
+    depth = _floor_with_low_box(rays_pitched(pitch), 1.0, 2.5, 3.5, 0.5, 0.8)
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    got = run(depth, pitch=pitch, layout=layout)
+    half_deg = math.degrees(math.atan(0.5 / 2.5))                 # 11.3 degrees
+    for j in range(72):
+        lo, hi = element_edges_deg(layout, j)
+        if -half_deg + 1 < lo and hi < half_deg - 1:              # wholly in front of the box
+            nearest = min(abs(lo), abs(hi)) if lo * hi > 0 else 0.0
+            expected = math.floor(250 / math.cos(math.radians(nearest)))
+            assert expected - 1 <= got[j] <= expected + 2, (j, got[j], expected)
+        elif lo > half_deg + 1 or hi < -half_deg - 1:             # wholly beside it: floor only
+            assert got[j] == FREE or (got[j] == UNKNOWN and abs(lo) > 40), (j, got[j])
+    assert got[int(layout.element_of(0.0))] in (249, 250)
+
+
+def test_rolled_vehicle_over_a_floor_sees_only_the_wall():
+    roll = math.radians(20)
+    rays = rays_rolled(roll)
+    depth = np.fmin(hit_floor(rays, 1.0), hit_vertical_plane(rays, 1.0, 0.0, 6.0))
+    got = run(depth, roll=roll)
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    # Wall x = 6: along bearing t the range is 6 / cos t; the floor never shows.
+    for j in (0, 20, 35, 36, 50, 71):
+        lo, hi = element_edges_deg(layout, j)
+        nearest = 0.0 if lo <= 0 <= hi else min(abs(lo), abs(hi))
+        expected = math.floor(600 / math.cos(math.radians(nearest)))
+        assert expected - 1 <= got[j] <= expected + 4, (j, got[j], expected)
+
+
+# --- an obstacle straddling two sectors -------------------------------------------------------
+def test_obstacle_straddling_two_elements_appears_in_both():
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    # Symmetric view: the boundary between elements 35 and 36 is bearing 0.
+    assert element_edges_deg(layout, 36)[0] == pytest.approx(0.0, abs=1e-9)
+    rays = rays_level()
+    x, y, _ = rays
+    wall = hit_vertical_plane(rays, 1.0, 0.0, 8.0)
+    pole = hit_vertical_plane(rays, 1.0, 0.0, 2.0)
+    half_width = 2.0 * math.tan(math.radians(0.5))                # +-0.5 degree at 2 m
+    depth = np.where(np.abs(pole * y) <= half_width, pole, wall)
+    got = run(depth, layout=layout)
+    assert got[35] in (199, 200) and got[36] in (199, 200)
+    for j in (34, 37):
+        lo, hi = element_edges_deg(layout, j)
+        expected = math.floor(800 / math.cos(math.radians(min(abs(lo), abs(hi)))))
+        assert expected - 1 <= got[j] <= expected + 1
+
+
+# --- layouts -------------------------------------------------------------------------------
+def test_fov_layout_offset_is_the_centre_of_element_zero():
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    assert layout.kind == "fov"
+    assert layout.increment_deg == pytest.approx(HFOV_DEG / 72)
+    assert layout.angle_offset_deg == pytest.approx(-HFOV_DEG / 2 + HFOV_DEG / 144)
+    assert layout.centres_deg()[-1] == pytest.approx(HFOV_DEG / 2 - HFOV_DEG / 144)
+
+
+def test_fov_layout_follows_mount_yaw_and_an_off_centre_principal_point():
+    intr = Intrinsics(264.0, 264.0, 300.0, 179.5, 640, 360)
+    left = math.degrees(math.atan((-0.5 - 300.0) / 264.0))
+    right = math.degrees(math.atan((639.5 - 300.0) / 264.0))
+    layout = geometry.make_layout("fov", [(intr, Mount(yaw_deg=30.0))])
+    assert layout.increment_deg == pytest.approx((right - left) / 72)
+    assert layout.angle_offset_deg == pytest.approx(30.0 + left + (right - left) / 144)
+
+
+def test_fov_layout_spans_several_cameras():
+    front, right_cam = (INTR, Mount()), (INTR, Mount(yaw_deg=90.0))
+    layout = geometry.make_layout("fov", [front, right_cam])
+    span = 90.0 + HFOV_DEG                                        # -50.5 .. 140.5
+    assert layout.increment_deg == pytest.approx(span / 72)
+    assert layout.start_deg == pytest.approx(-HFOV_DEG / 2)
+    # A camera straddling +-180 degrees: the covering arc wraps, not 360 degrees wide.
+    back = geometry.make_layout("fov", [(INTR, Mount(yaw_deg=180.0))])
+    assert back.increment_deg == pytest.approx(HFOV_DEG / 72)
+    assert back.start_deg % 360 == pytest.approx(180 - HFOV_DEG / 2)
+
+
+def test_px4_layout_is_five_degree_elements_on_multiples_of_five_over_360():
+    layout = geometry.make_layout("px4", [(INTR, Mount(yaw_deg=12.0))])
+    assert (layout.kind, layout.increment_deg, layout.angle_offset_deg) == ("px4", 5.0, 0.0)
+    centres = layout.centres_deg()
+    assert np.allclose(np.mod(centres, 5.0), 0.0)
+    assert len(set(np.round(np.mod(centres, 360.0)).astype(int))) == 72
+    assert int(layout.element_of(-2.4)) == 0 and int(layout.element_of(2.6)) == 1
+    assert int(layout.element_of(-2.6)) == 71 and int(layout.element_of(180.0)) == 36
+
+
+def test_px4_layout_fills_unseen_directions_with_unknown():
+    layout = geometry.make_layout("px4", [(INTR, Mount())])
+    got = run(np.full((360, 640), 3.0), layout=layout)
+    assert got[0] in (299, 300)
+    # Element 1 covers [2.5, 7.5) degrees: nearest range 3 / cos(2.5).
+    assert got[1] == math.floor(300 / math.cos(math.radians(2.5)))
+    # The view is +-50.5 degrees: elements 11..61 (52.5 .. 307.5 degrees) see nothing.
+    assert (got[11:62] == UNKNOWN).all()
+    assert (got[:11] != UNKNOWN).all() and (got[62:] != UNKNOWN).all()
+
+
+def test_layout_kind_is_checked():
+    with pytest.raises(ConfigError, match="auto"):
+        geometry.make_layout("auto", [(INTR, Mount())])
+    assert geometry.resolve_layout_kind("auto", "px4") == "px4"
+    assert geometry.resolve_layout_kind("auto", "ardupilot") == "fov"
+    assert geometry.resolve_layout_kind("auto", None) == "fov"
+    assert geometry.resolve_layout_kind("px4", "ardupilot") == "px4"
+    with pytest.raises(ValueError):
+        geometry.SectorLayout("fov", -1.0, 0.0)
+    with pytest.raises(ValueError):
+        geometry.SectorLayout("fov", 6.0, 0.0)                    # 72 x 6 > 360 degrees
+
+
+# --- camera mount yaw and several cameras ---------------------------------------------------
+def test_camera_yawed_ninety_right_reports_in_the_right_elements():
+    # Mount yaw 90: a wall 2.5 m to the vehicle's right (y = 2.5) is square to the
+    # optical axis, so Z = 2.5 on every pixel (from rays_yawed: y = 1 + 0*a).
+    mount = Mount(yaw_deg=90.0)
+    depth = hit_vertical_plane(rays_yawed(90.0), 0.0, 1.0, 2.5)
+    assert np.allclose(depth, 2.5)
+    px4 = geometry.make_layout("px4", [(INTR, mount)])
+    got = run(depth, mount=mount, layout=px4)
+    assert got[18] in (249, 250)                                  # 90 degrees: right
+    assert got[22] == math.floor(250 / math.cos(math.radians(17.5)))   # [107.5, 112.5)
+    assert (got[:7] == UNKNOWN).all() and got[54] == UNKNOWN     # ahead and left unseen
+    fov = geometry.make_layout("fov", [(INTR, mount)])
+    assert fov.angle_offset_deg == pytest.approx(90 - HFOV_DEG / 2 + HFOV_DEG / 144)
+    got = run(depth, mount=mount, layout=fov)
+    assert got[35] in (249, 250) and got[36] in (249, 250)
+
+
+def test_merge_of_three_cameras_into_one_message():
+    px4 = geometry.make_layout("px4", [(INTR, Mount(yaw_deg=y)) for y in (0.0, 90.0, -90.0)])
+    front = run(np.full((360, 640), 4.0), mount=Mount(), layout=px4)          # wall x = 4
+    right = run(np.full((360, 640), np.inf), mount=Mount(yaw_deg=90.0), layout=px4)  # too far
+    left = run(np.full((360, 640), np.nan), mount=Mount(yaw_deg=-90.0), layout=px4)  # no data
+    merged = geometry.merge_distances([front, right, left], CFG)
+    assert merged[0] in (399, 400)
+    assert merged[18] == FREE                                     # right: observed, clear
+    assert merged[54] == UNKNOWN and merged[36] == UNKNOWN        # left: no data; behind: unseen
+    # 45 degrees is seen by both front (the wall, 4 / cos 42.5) and right (free): obstacle wins.
+    assert right[9] == FREE
+    expected = math.floor(400 / math.cos(math.radians(42.5)))
+    assert merged[9] == front[9] and expected - 1 <= front[9] <= expected + 2
+
+
+def test_merge_is_min_of_observed_free_only_if_nobody_sees_an_obstacle():
+    a = np.array([UNKNOWN, FREE, 500, UNKNOWN] + [UNKNOWN] * 68, dtype=np.uint16)
+    b = np.array([300, UNKNOWN, FREE, UNKNOWN] + [UNKNOWN] * 68, dtype=np.uint16)
+    merged = geometry.merge_distances([a, b], CFG)
+    assert list(merged[:4]) == [300, FREE, 500, UNKNOWN]
+    assert (geometry.merge_distances([], CFG) == UNKNOWN).all()
+    with pytest.raises(ValueError, match="contract"):
+        geometry.merge_distances([np.zeros(72, dtype=np.uint16)], CFG)
+
+
+# --- value conventions -----------------------------------------------------------------------
+def test_special_depth_values_map_to_contract_values():
+    shape = (360, 640)
+    assert (run(np.full(shape, np.nan)) == UNKNOWN).all()
+    assert (run(np.zeros(shape)) == UNKNOWN).all()
+    assert (run(np.full(shape, -2.0)) == UNKNOWN).all()
+    assert (run(np.full(shape, -np.inf)) == CFG.min_distance_cm).all()   # too close: min, never 0
+    assert (run(np.full(shape, 0.1)) == CFG.min_distance_cm).all()       # 10 cm -> clamped to min
+    assert (run(np.full(shape, np.inf)) == FREE).all()                   # too far: observed free
+    assert (run(np.full(shape, 35.0)) == FREE).all()                     # beyond max: free
+
+
+def test_min_points_decides_observed_or_unknown():
+    depth = np.full((360, 640), np.nan)
+    depth[170:189, 320] = 3.0                                     # 19 points in element 36
+    got = run(depth)
+    assert (got == UNKNOWN).all()
+    depth[189, 320] = 3.0                                         # the 20th
+    got = run(depth)
+    assert got[36] == 300 and (np.delete(got, 36) == UNKNOWN).all()
+
+
+def test_single_near_pixel_sets_its_element_minimum():
+    depth = np.full((360, 640), 6.0)
+    depth[180, 330] = 1.5                                         # one pixel, bearing ~2.3 deg
+    got = run(depth)
+    j = int(geometry.make_layout("fov", [(INTR, Mount())]).element_of(
+        math.degrees(math.atan((330 - 319.5) / 264))))
+    assert got[j] == math.floor(150 * math.hypot(1.0, (330 - 319.5) / 264))
+    assert (np.delete(got, j) >= 600).all()
+
+
+def test_exclude_mask_drops_pixels():
+    depth = np.full((360, 640), 3.0)
+    depth[:, 400:] = np.inf
+    exclude = np.zeros((360, 640), dtype=bool)
+    exclude[:, :200] = True
+    got = run(depth, exclude=exclude)
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    left_j = int(layout.element_of(math.degrees(math.atan((100 - 319.5) / 264))))
+    mid_j = int(layout.element_of(math.degrees(math.atan((300 - 319.5) / 264))))
+    right_j = int(layout.element_of(math.degrees(math.atan((500 - 319.5) / 264))))
+    assert got[left_j] == UNKNOWN and 300 <= got[mid_j] < 310 and got[right_j] == FREE
+    assert (run(depth, exclude=np.ones((360, 640), dtype=bool)) == UNKNOWN).all()
+
+
+def test_cached_tables_give_the_same_answer():
+    depth = hit_floor(rays_pitched(-0.2), 1.0)
+    geometry.clear_cache()
+    first = run(depth, pitch=-0.2)
+    again = run(depth, pitch=-0.2)
+    other = run(np.full((360, 640), 3.0), pitch=0.0)
+    assert np.array_equal(first, again)
+    assert np.array_equal(run(depth, pitch=-0.2), first) and not np.array_equal(first, other)
+
+
+def test_bad_inputs_are_refused_with_the_field_named():
+    layout = geometry.make_layout("fov", [(INTR, Mount())])
+    with pytest.raises(SourceError, match="shape"):
+        geometry.obstacle_distances_cm(np.zeros((10, 10), np.float32), INTR, Mount(), 0, 0, layout, CFG)
+    with pytest.raises(SourceError, match="dtype"):
+        geometry.obstacle_distances_cm(np.zeros((360, 640), np.int16), INTR, Mount(), 0, 0, layout, CFG)
+    with pytest.raises(SourceError, match="exclude_mask"):
+        geometry.obstacle_distances_cm(np.zeros((360, 640), np.float32), INTR, Mount(), 0, 0, layout,
+                                       CFG, exclude_mask=np.zeros((360, 640), np.uint8))
+
+
+# --- the shortcut we do not use ----------------------------------------------------------------
+def test_band_loop_shortcut_behaves_like_the_common_script():
+    wall = np.full((360, 640), 3.0, dtype=np.float32)
+    out = geometry.band_loop_distances_cm(wall, INTR, 0.0, CFG)
+    assert (out == 300).all()                                     # optical depth, every column
+    far = np.full((360, 640), np.inf, dtype=np.float32)
+    assert (geometry.band_loop_distances_cm(far, INTR, 0.0, CFG) == UNKNOWN).all()  # free -> unknown
+    layout = geometry.band_loop_layout(INTR)
+    assert layout.angle_offset_deg == pytest.approx(-HFOV_DEG / 2)   # the left edge, not the centre
