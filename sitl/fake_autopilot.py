@@ -217,7 +217,9 @@ class FakeAutopilot:
             return self.model.limit_velocity(vx_fwd_mps, vy_right_mps, self._clock() if t_s is None else t_s)
 
     def summary(self) -> dict:
-        """Counts and rates per message type, violations, heartbeat, proximity view."""
+        """Counts and rates per message type, violations (distinct texts) and
+        violation_counts (per code), heartbeat, granted streams, timesync, the
+        proximity view. JSON-serialisable."""
         now = self._clock()
         with self._lock:
             msgs = {}
@@ -232,8 +234,9 @@ class FakeAutopilot:
                 "heartbeat": {"count": hb["count"], "rate_hz": hb["rate_hz"],
                               "window_rate_hz": self.model.heartbeat_rate_hz(now),
                               "system_status": self.model.companion_status},
-                "violations": dict(self.model.violation_counts),
-                "violation_examples": list(dict.fromkeys(v for _, v in self.model.violations))[:20],
+                # distinct violation texts (bounded) and how often each code was seen
+                "violations": list(dict.fromkeys(v for _, v in self.model.violations))[:50],
+                "violation_counts": dict(self.model.violation_counts),
                 "streams_hz": {_STREAMABLE[m]: round(1.0 / p, 2) for m, p in self._intervals.items()},
                 "timesync": {"answered": len(self._ts_rtts),
                              "rtt_s_min": min(self._ts_rtts) if self._ts_rtts else None},
@@ -408,8 +411,8 @@ def format_summary(s: dict) -> str:
         lines.append(f"  proximity ok={prox['proximity_ok']} observed bins {prox['observed_bins']}, "
                      f"nearest {prox['nearest_m']} m")
     if s["violations"]:
-        lines.append("  VIOLATIONS: " + ", ".join(f"{k} x{v}" for k, v in sorted(s["violations"].items())))
-        lines += [f"    {v}" for v in s["violation_examples"]]
+        lines.append("  VIOLATIONS: " + ", ".join(f"{k} x{v}" for k, v in sorted(s["violation_counts"].items())))
+        lines += [f"    {v}" for v in s["violations"][:20]]
     else:
         lines.append("  no contract violations")
     return "\n".join(lines)
