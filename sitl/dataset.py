@@ -161,6 +161,14 @@ def read_middlebury_calib(path: str | Path) -> dict:
         raise DataError(f"Middlebury calibration '{p}': missing or bad field ({exc})") from exc
 
 
+def middlebury_scenes(root: str | Path, split: str = "train") -> tuple[str, ...]:
+    """The scenes of a split ('train', 'test', 'all') present under ``root``."""
+    chosen = {"train": MIDDLEBURY_TRAIN, "test": MIDDLEBURY_TEST, "all": MIDDLEBURY_TRAIN + MIDDLEBURY_TEST}.get(split)
+    if chosen is None:
+        raise ConfigError(f"split {split!r}: train, test or all")
+    return tuple(s for s in chosen if (Path(root) / s).is_dir())
+
+
 def load_middlebury_pairs(dir: str | Path, lux: float, seed: int = 0, scenes: tuple[str, ...] | None = None,
                           split: str = "train", params: SensorParams | None = None,
                           stereo: StereoParams | None = None) -> list[dict]:
@@ -177,11 +185,7 @@ def load_middlebury_pairs(dir: str | Path, lux: float, seed: int = 0, scenes: tu
     """
     root = Path(dir)
     if scenes is None:
-        chosen = {"train": MIDDLEBURY_TRAIN, "test": MIDDLEBURY_TEST,
-                  "all": MIDDLEBURY_TRAIN + MIDDLEBURY_TEST}.get(split)
-        if chosen is None:
-            raise ConfigError(f"split {split!r}: train, test or all")
-        scenes = tuple(s for s in chosen if (root / s).is_dir())
+        scenes = middlebury_scenes(root, split)
     if not scenes:
         raise DataError(f"Middlebury folder '{root}': none of the requested scenes is there")
     out = []
@@ -227,7 +231,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     if getattr(args, "action", None) != "generate":
-        raise ConfigError("companion dataset: say what to do: 'companion dataset generate --out DIR ...'")
+        raise ConfigError("say what to do: 'companion dataset generate --out DIR --frames N --seed S'")
     try:
         lo, hi = (float(x) for x in args.lux.split(","))
     except ValueError as exc:

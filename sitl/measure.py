@@ -1,0 +1,190 @@
+"""Measurements for docs/simulation.md: simulator speed, simulated vs real ZED depth, wall stops.
+
+    python -m sitl.measure fps        # frames per second at 640x360 (median of repeats)
+    python -m sitl.measure zed        # statistics of the real ZED 2i sample vs simulated depth
+    python -m sitl.measure wall       # approach-wall stopping distances at 0.3, 3, 30 lux
+    python -m sitl.measure all --json OUT
+
+``depth_stats`` is the yardstick for the comparison: hole fraction, the left band the matcher
+cannot see, hole structure (connected components), edge behaviour (holes and "flying" in-between
+values next to depth discontinuities) and noise growth with distance (robust high-pass residual per
+depth bin, fitted as sigma = a * z^p, and the disparity noise it implies).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+
+import cv2
+import numpy as np
+
+ZED_SAMPLE = "/work/shared/data/zed2i_depth_sample/zed_depth.npy"
+
+
+def depth_stats(depth_m: np.ndarray, fx: float, baseline_m: float = 0.12) -> dict:
+    """Statistics of one depth map (float HxW metres; NaN/inf = no depth)."""
+    d = depth_m.astype(np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    h, w = d.shape
+    out = {"hole_fraction": round(float(1 - valid.mean()), 4)}
+    col_holes = 1 - valid.mean(axis=0)
+    band = 0
+    while band < w and col_holes[band] > 0.9:
+        band += 1
+    out["left_band_px"] = band
+    out["left_band_fraction_of_width"] = round(band / w, 4)
+    holes = (~valid).astype(np.uint8)
+    holes[:, :band] = 0
+    n, _, st, _ = cv2.connectedComponentsWithStats(holes, connectivity=8)
+    areas = st[1:, 4] if n > 1 else np.array([0])
+    mpx = h * w / 1e6
+    out["hole_components_per_mpx"] = round((n - 1) / mpx, 1)
+    out["hole_pixels_in_blobs_over_0.1pct"] = round(float(areas[areas > 0.001 * h * w].sum() / max(areas.sum(), 1)), 3)
+    # Fill holes for neighbourhood statistics with a large median of valid pixels only.
+    filled = np.where(valid, d, np.nan)
+    med = cv2.medianBlur(np.nan_to_num(filled, nan=0.0).astype(np.float32), 5)
+    lo = cv2.erode(np.where(valid, d, np.inf).astype(np.float32), np.ones((7, 7), np.uint8))
+    hi = cv2.dilate(np.where(valid, d, 0).astype(np.float32), np.ones((7, 7), np.uint8))
+    spread = np.where(np.isfinite(lo) & (hi > 0), (hi - lo) / np.maximum(lo, 1e-3), 0)
+    edge = spread > 0.15                                    # a depth step of 15 % within 7x7
+    near_edge = cv2.dilate(edge.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    near_edge[:, :band + 4] = False
+    away = ~near_edge
+    away[:, :band + 4] = False
+    out["edge_pixel_fraction"] = round(float(edge.mean()), 4)
+    out["holes_near_edges"] = round(float((~valid & near_edge).sum() / max(near_edge.sum(), 1)), 4)
+    out["holes_away_from_edges"] = round(float((~valid & away).sum() / max(away.sum(), 1)), 4)
+    inter = valid & edge & (d > lo * 1.03) & (d < hi * 0.97)
+    out["flying_pixels_at_edges"] = round(float(inter.sum() / max((valid & edge).sum(), 1)), 4)
+    # Noise: residual from a smooth local surface (normalised Gaussian, sigma 2 px) on smooth areas;
+    # robust sigma = IQR / 1.349 per depth bin (SGBM's 1/16 px steps make a median-based MAD zero).
+    w_valid = valid.astype(np.float32)
+    num = cv2.GaussianBlur(np.where(valid, d, 0).astype(np.float32), (0, 0), 2.0)
+    den = cv2.GaussianBlur(w_valid, (0, 0), 2.0)
+    surf = np.where(den > 0.5, num / np.maximum(den, 1e-6), np.nan)
+    smooth = valid & ~near_edge & np.isfinite(surf)
+    rows = noise_rows(d[smooth], (d - surf)[smooth], fx, baseline_m)
+    out["noise_by_depth"] = rows
+    out["noise_exponent_p"] = _exponent(rows)
+    out["depth_range_m"] = [round(float(np.percentile(d[valid], 1)), 2), round(float(np.percentile(d[valid], 99)), 2)] \
+        if valid.any() else None
+    return out
+
+
+def noise_rows(z: np.ndarray, resid: np.ndarray, fx: float, baseline_m: float) -> list[dict]:
+    """Robust sigma of ``resid`` (m) per depth bin of ``z`` (m), and the disparity noise it implies."""
+    rows = []
+    edges_m = [0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 20.0]
+    for a, b in zip(edges_m[:-1], edges_m[1:]):
+        sel = (z >= a) & (z < b)
+        if sel.sum() < 2000:
+            continue
+        q25, q75 = np.percentile(resid[sel], [25, 75])
+        sigma = float(q75 - q25) / 1.349
+        zc = float(np.median(z[sel]))
+        rows.append({"z_m": round(zc, 2), "sigma_mm": round(sigma * 1000, 2),
+                     "sigma_disp_px": round(sigma * fx * baseline_m / (zc * zc), 3), "pixels": int(sel.sum())})
+    return rows
+
+
+def _exponent(rows: list[dict]) -> float | None:
+    fit = [(math.log(r["z_m"]), math.log(r["sigma_mm"])) for r in rows if r["sigma_mm"] > 0]
+    if len(fit) < 2:
+        return None
+    xs, ys = zip(*fit)
+    return round(float(np.polyfit(xs, ys, 1)[0]), 2)
+
+
+def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3.0, repeats: int = 20) -> dict:
+    from .camera import StereoCamera
+    from .scene import get_scene
+    from .vehicle import VehicleState
+    cam = StereoCamera(get_scene(scene), resolution)
+    rng = np.random.default_rng(0)
+    st = VehicleState(0.0, (0.5, 0.0, -1.2))
+    cam.capture(st, 0.0, lux, rng)                          # warm caches
+    parts = {"render_ms": [], "sensor_ms": [], "sgbm_ms": [], "total_ms": []}
+    for i in range(repeats):
+        st = VehicleState(0.0, (0.5 + 0.05 * i, 0.1, -1.2), yaw_rad=0.02 * i)
+        t0 = time.perf_counter()
+        truth, al, ar, _ = cam.render(st)
+        t1 = time.perf_counter()
+        left, right, _ = cam.expose(al, ar, lux, rng)
+        t2 = time.perf_counter()
+        cam.depth_from_pair(left, right)
+        t3 = time.perf_counter()
+        for k, v in (("render_ms", t1 - t0), ("sensor_ms", t2 - t1), ("sgbm_ms", t3 - t2), ("total_ms", t3 - t0)):
+            parts[k].append(v * 1000)
+    out = {k: round(statistics.median(v), 1) for k, v in parts.items()}
+    out["total_ms_iqr"] = [round(float(np.percentile(parts["total_ms"], q)), 1) for q in (25, 75)]
+    out["fps"] = round(1000.0 / out["total_ms"], 2)
+    out.update({"resolution": resolution, "scene": scene, "lux": lux, "repeats": repeats})
+    try:
+        out["load_average_1min"] = round(float(open("/proc/loadavg").read().split()[0]), 2)
+    except OSError:
+        pass
+    return out
+
+
+def measure_zed(lux_levels=(300.0, 3.0, 0.3), seed: int = 0) -> dict:
+    from .camera import StereoCamera
+    from .scene import get_scene
+    from .vehicle import VehicleState
+    real = np.load(ZED_SAMPLE).astype(np.float32) / 1000.0
+    out = {"real_zed2i_hd720_ultra": depth_stats(real, 528.0)}
+    # A similar indoor view: the room from its back corner toward the far corner, depths ~1-7 m.
+    cam = StereoCamera(get_scene("room"), "hd720")
+    st = VehicleState(0.0, (0.0, -1.5, -1.3), yaw_rad=math.radians(25), pitch_rad=math.radians(-10))
+    rng = np.random.default_rng(seed)
+    for lux in lux_levels:
+        f = cam.capture(st, 0.0, lux, rng)
+        out[f"sim_hd720_sgbm_{lux:g}lux"] = depth_stats(f.depth_m, cam.intrinsics.fx)
+        ok = np.isfinite(f.depth_m) & np.isfinite(f.truth_m)
+        rel = np.abs(f.depth_m[ok] - f.truth_m[ok]) / f.truth_m[ok]
+        err_rows = noise_rows(f.truth_m[ok], (f.depth_m - f.truth_m)[ok], cam.intrinsics.fx, 0.12)
+        out[f"sim_hd720_sgbm_{lux:g}lux"]["vs_truth"] = {
+            "median_rel_error": round(float(np.median(rel)), 4), "rel_error_over_5pct": round(float((rel > 0.05).mean()), 4),
+            "error_by_depth": err_rows, "error_exponent_p": _exponent(err_rows)}
+    out["sim_truth"] = depth_stats(f.truth_m, cam.intrinsics.fx)
+    return out
+
+
+def measure_wall(lux_levels=(0.3, 3.0, 30.0), autopilot: str = "ardupilot", seed: int = 0) -> list[dict]:
+    from .scenarios import run_scenario
+    keep = ("light_lux", "autopilot", "min_clearance_m", "final_clearance_m", "collided", "stopped",
+            "violation_count", "mean_valid_depth_fraction", "frames", "wall_time_s", "margin_m")
+    rows = []
+    for lux in lux_levels:
+        o = run_scenario("approach-wall", light_lux=lux, enhancer="none", autopilot=autopilot, seed=seed)
+        rows.append({k: o[k] for k in keep})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sitl.measure")
+    ap.add_argument("what", choices=("fps", "zed", "wall", "all"))
+    ap.add_argument("--json", metavar="OUT")
+    ap.add_argument("--autopilot", default="ardupilot", choices=("ardupilot", "px4"))
+    a = ap.parse_args(argv)
+    res: dict = {}
+    if a.what in ("fps", "all"):
+        res["fps"] = measure_fps()
+    if a.what in ("zed", "all"):
+        res["zed"] = measure_zed()
+    if a.what in ("wall", "all"):
+        res["wall"] = measure_wall(autopilot=a.autopilot)
+    text = json.dumps(res, indent=1)
+    print(text)
+    if a.json:
+        with open(a.json, "w") as fh:
+            fh.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
