@@ -1,0 +1,307 @@
+"""Laser/camera scale fusion: geometry, convergence in a simulated flight, fall-backs, properties.
+
+The world is exact analytic geometry (a level floor, a wall ahead and boxes standing on the floor)
+ray-cast per pixel here; the simulated ZED depth is ``scale * Z + offset`` plus stereo noise growing
+with Z^2 and holes; the simulated LIDAR-Lite is the true beam range, noisy and quantised to 1 cm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st, HealthCheck
+
+from companion.config import CameraConfig, FusionConfig, RangefinderConfig
+from companion.frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample
+from companion.fusion import (ScaleFusion, body_from_camera, ground_plane_camera, level_from_body,
+                              predicted_ground_depth)
+
+INTR = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
+HALF = INTR.scaled(320, 180)        # the flights run at half resolution to keep the suite fast
+SMALL = Intrinsics(264.0 / 8, 264.0 / 8, 39.5, 22.0, 80, 45)
+
+
+@dataclass
+class World:
+    """Level floor at z = 0 (level frame, z down), a wall x = wall_x_m, boxes (x0, x1, y0, y1, height)."""
+
+    wall_x_m: float = 12.0
+    boxes: list = field(default_factory=lambda: [(4.0, 5.0, -0.6, 0.4, 0.7)])
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Ray parameter t of the first hit (dirs N x 3, any length), inf when nothing is hit."""
+        t = np.full(dirs.shape[0], np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tf = -origin[2] / dirs[:, 2]
+            t = np.where((dirs[:, 2] > 0) & (tf > 0), tf, t)
+            tw = (self.wall_x_m - origin[0]) / dirs[:, 0]
+            t = np.where((dirs[:, 0] > 0) & (tw > 0) & (tw < t), tw, t)
+            for x0, x1, y0, y1, hgt in self.boxes:
+                lo = np.array([x0, y0, -hgt]) - origin
+                hi = np.array([x1, y1, 0.0]) - origin
+                a, b = lo / dirs, hi / dirs
+                tmin = np.nanmax(np.minimum(a, b), axis=1)
+                tmax = np.nanmin(np.maximum(a, b), axis=1)
+                hit = (tmax >= tmin) & (tmin > 0)
+                t = np.where(hit & (tmin < t), tmin, t)
+        return t
+
+
+def true_depth(world: World, intr: Intrinsics, mount: Mount, alt_m: float, roll: float, pitch: float):
+    """Z (HxW, metres) of every pixel."""
+    xn = (np.arange(intr.width) - intr.cx) / intr.fx
+    yn = (np.arange(intr.height) - intr.cy) / intr.fy
+    xx, yy = np.meshgrid(xn, yn)
+    rays_c = np.stack([xx, yy, np.ones_like(xx)], axis=-1).reshape(-1, 3)
+    r_lb = level_from_body(roll, pitch)
+    dirs = rays_c @ (r_lb @ body_from_camera(mount)).T
+    origin = np.array([0.0, 0.0, -alt_m]) + r_lb @ np.array([mount.x_m, mount.y_m, mount.z_m])
+    return world.cast(origin, dirs).reshape(intr.height, intr.width).astype(np.float32)
+
+
+def laser_range_m(world: World, rcfg: RangefinderConfig, alt_m: float, roll: float, pitch: float) -> float:
+    r_lb = level_from_body(roll, pitch)
+    beam = np.array([0.0, 0.0, 1.0]) if rcfg.orientation == "down" else np.array([1.0, 0.0, 0.0])
+    origin = np.array([0.0, 0.0, -alt_m]) + r_lb @ np.array([rcfg.mount_x_m, rcfg.mount_y_m, rcfg.mount_z_m])
+    return float(world.cast(origin, (r_lb @ beam)[None, :])[0])
+
+
+def camera_depth(z_true: np.ndarray, scale: float, offset_m: float, rng, sigma_d_px=0.15, holes=0.1,
+                 intr: Intrinsics = INTR):
+    """What a mis-scaled stereo camera reports: NaN holes, +inf beyond 20 m, noise ~ Z^2."""
+    z = scale * z_true + offset_m
+    z = z + rng.standard_normal(z.shape).astype(np.float32) * (z_true ** 2 * sigma_d_px
+                                                                / (intr.fx * intr.baseline_m))
+    z = z.astype(np.float32)
+    z[~np.isfinite(z_true) | (z > 20.0)] = np.inf
+    z[rng.random(z.shape) < holes] = np.nan
+    return z
+
+
+def scale_error(depth: np.ndarray, z_true: np.ndarray) -> float:
+    """|median(Z_out / Z_true) - 1| over pixels valid in both (the error fusion is meant to remove)."""
+    ok = np.isfinite(depth) & np.isfinite(z_true) & (z_true < 20.0)
+    return abs(float(np.median(depth[ok] / z_true[ok])) - 1.0)
+
+
+def median_rel_error(depth: np.ndarray, z_true: np.ndarray) -> float:
+    ok = np.isfinite(depth) & np.isfinite(z_true) & (z_true < 20.0)
+    return float(np.median(np.abs(depth[ok] / z_true[ok] - 1.0)))
+
+
+def flight(t_s: float):
+    """Altitude (m), roll, pitch (rad), wall distance (m): a forward flight with climb and wobble."""
+    alt = 1.6 + 0.25 * t_s + 0.1 * math.sin(2.0 * t_s)
+    roll = math.radians(4.0) * math.sin(0.9 * t_s + 0.3)
+    pitch = math.radians(-5.0) + math.radians(3.0) * math.sin(1.3 * t_s)
+    return alt, roll, pitch, 12.0 - 1.5 * t_s
+
+
+def run_flight(scale, offset_m, *, seconds=3.0, fps=30.0, laser_hz=50.0, mount=Mount(pitch_deg=-10.0, x_m=0.1),
+               rcfg=RangefinderConfig(), fcfg=FusionConfig(), laser_ok=lambda t: True, seed=1,
+               world_fn=lambda t: World(12.0 - 1.5 * t, [(5.0 - 1.5 * t, 6.0 - 1.5 * t, -0.6, 0.4, 0.7)]),
+               intr=HALF):
+    """Fly; yield per frame (t_s, fused FusionResult, z_true, unfused depth)."""
+    rng = np.random.default_rng(seed)
+    fusion = ScaleFusion(fcfg, rcfg, CameraConfig())
+    laser_dt = 1.0 / laser_hz
+    next_laser, sample = 0.0, None
+    out = []
+    for i in range(int(seconds * fps)):
+        t = i / fps
+        while next_laser <= t:   # the newest laser sample at the time the frame is processed
+            alt, roll, pitch, _ = flight(next_laser)
+            r = laser_range_m(world_fn(next_laser), rcfg, alt, roll, pitch) + rng.normal(0, 0.02)
+            if laser_ok(next_laser):
+                sample = RangeSample(next_laser, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm)
+            next_laser += laser_dt
+        alt, roll, pitch, _ = flight(t)
+        z = true_depth(world_fn(t), intr, mount, alt, roll, pitch)
+        cam = camera_depth(z, scale, offset_m, rng, intr=intr)
+        frame = DepthFrame(t, cam, intr, mount, "test", i)
+        res = fusion.update(frame, sample, Attitude(t, roll, pitch), t + 0.01)
+        out.append((t, res, z, cam))
+    return out
+
+
+def time_to_within(results, limit=0.02) -> float:
+    """First time after which the fused scale error stays within ``limit``."""
+    t_ok = math.inf
+    for t, res, z, _ in results:
+        if scale_error(res.frame.depth_m, z) <= limit:
+            t_ok = min(t_ok, t)
+        else:
+            t_ok = math.inf
+    return t_ok
+
+
+# --- geometry -------------------------------------------------------------------------------------
+def test_zero_mount_looks_forward_and_pitch_up_is_up():
+    r = body_from_camera(Mount())
+    np.testing.assert_allclose(r @ [0, 0, 1], [1, 0, 0], atol=1e-12)   # optical axis -> forward
+    np.testing.assert_allclose(r @ [1, 0, 0], [0, 1, 0], atol=1e-12)   # image right -> body right
+    up = body_from_camera(Mount(pitch_deg=30.0)) @ [0, 0, 1]
+    assert up[2] < 0 and up[0] > 0                                         # pitched up: z (down) < 0
+    right = body_from_camera(Mount(yaw_deg=90.0)) @ [0, 0, 1]
+    np.testing.assert_allclose(right, [0, 1, 0], atol=1e-12)
+
+
+def test_predicted_ground_depth_matches_ray_cast_floor():
+    mount = Mount(pitch_deg=-20.0, x_m=0.1, z_m=0.05)
+    rcfg = RangefinderConfig(mount_x_m=-0.05, mount_z_m=0.08)
+    roll, pitch, alt = math.radians(5.0), math.radians(-7.0), 2.3
+    world = World(wall_x_m=1e6, boxes=[])
+    z_true = true_depth(world, INTR, mount, alt, roll, pitch)
+    r = laser_range_m(world, rcfg, alt, roll, pitch)
+    n, d = ground_plane_camera(r, roll, pitch, np.array([-0.05, 0.0, 0.08]), mount)
+    xn = ((np.arange(640) - INTR.cx) / INTR.fx)[None, :]
+    yn = ((np.arange(360) - INTR.cy) / INTR.fy)[:, None]
+    z_pred = predicted_ground_depth(n, d, xn, yn)
+    ok = np.isfinite(z_true) & (z_true < 50)
+    assert ok.sum() > 50000
+    np.testing.assert_allclose(z_pred[ok], z_true[ok], rtol=1e-4)
+    assert np.all(np.isnan(z_pred[~np.isfinite(z_true)]))    # rays above the horizon miss the floor
+
+
+# --- convergence ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("scale,offset_m", [(1.10, 0.03), (1.15, -0.03), (0.80, 0.04), (1.20, 0.05)])
+def test_fused_depth_within_2_percent_within_2_s(scale, offset_m):
+    results = run_flight(scale, offset_m, seconds=2.5)
+    t_ok = time_to_within(results)
+    assert t_ok <= 2.0, f"scale {scale}: fused depth not within 2 % by 2 s (from {t_ok})"
+    t, res, z, cam = results[-1]
+    assert res.state == "fused"
+    assert scale_error(cam, z) > 0.08                         # the camera alone is far off
+    assert res.scale == pytest.approx(scale, abs=0.01) and res.offset_m == pytest.approx(offset_m, abs=0.02)
+    assert median_rel_error(res.frame.depth_m, z) < 0.5 * median_rel_error(cam, z)
+
+
+def test_forward_laser_gives_the_ratio_at_the_beam_pixel():
+    rcfg = RangefinderConfig(orientation="forward", mount_x_m=0.1, mount_y_m=0.05, mount_z_m=0.0)
+    mount = Mount(x_m=0.1, y_m=-0.06)
+    results = run_flight(1.15, 0.0, seconds=1.5, rcfg=rcfg, mount=mount,
+                         world_fn=lambda t: World(8.0 - 1.5 * t, []))
+    t, res, z, cam = results[-1]
+    assert res.state == "fused"
+    assert res.scale == pytest.approx(1.15, abs=0.02)
+    assert scale_error(res.frame.depth_m, z) < 0.02
+    assert not res.ground_mask.any()                          # no ground model with a forward beam
+
+
+def test_ground_mask_covers_floor_not_box_or_wall():
+    results = run_flight(1.2, 0.0, seconds=1.0)
+    t, res, z, cam = results[-1]
+    alt, roll, pitch, wall = flight(t)
+    world = World(wall, [])
+    floor_only = true_depth(World(1e6, []), HALF, Mount(pitch_deg=-10.0, x_m=0.1), alt, roll, pitch)
+    on_floor = np.isfinite(z) & np.isclose(z, floor_only, rtol=1e-4) & np.isfinite(cam)
+    off_floor = np.isfinite(z) & (z < 0.85 * floor_only) & np.isfinite(cam)   # box and wall pixels
+    assert on_floor.sum() > 2500 and off_floor.sum() > 250
+    assert res.ground_mask[on_floor].mean() > 0.9
+    assert res.ground_mask[off_floor].mean() < 0.05
+    assert not res.ground_mask[~np.isfinite(cam)].any()      # unknown depth is never called ground
+    del world
+
+
+# --- health and fall-backs ------------------------------------------------------------------------
+def test_laser_dropout_holds_then_unfused_never_worse():
+    fcfg = FusionConfig(hold_s=1.0)
+    results = run_flight(1.2, 0.0, seconds=3.5, fcfg=fcfg, laser_ok=lambda t: t < 1.5, fps=15.0)
+    states = [r.state for _, r, _, _ in results]
+    ts = [t for t, *_ in results]
+    assert states[int(1.0 * 15)] == "fused"
+    # laser gone at 1.5 s, last sample older than max_range_age_s shortly after: holding, then unfused
+    holding = [t for t, s in zip(ts, states) if s == "holding"]
+    unfused = [t for t, s in zip(ts, states) if s == "unfused"]
+    last_fused = max(t for t, s in zip(ts, states) if s == "fused")
+    assert 1.5 <= last_fused <= 1.5 + fcfg.max_range_age_s + 0.05
+    assert holding and min(holding) > last_fused and max(holding) <= last_fused + fcfg.hold_s + 1e-9
+    assert unfused and min(unfused) > last_fused + fcfg.hold_s - 0.04 and states[-1] == "unfused"
+    for t, res, z, cam in results:
+        assert scale_error(res.frame.depth_m, z) <= scale_error(cam, z) + 1e-3
+        if res.state == "unfused":
+            assert res.scale == 1.0 and res.frame.depth_m is cam
+    conf = [r.confidence for t, r, _, _ in results if r.state == "holding"]
+    assert conf == sorted(conf, reverse=True)                 # confidence decays while holding
+
+
+def test_stale_out_of_range_and_no_return_are_named():
+    fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    z = true_depth(World(1e6, []), INTR, Mount(pitch_deg=-10), 2.0, 0.0, 0.0)
+    frame = DepthFrame(10.0, z.copy(), INTR, Mount(pitch_deg=-10))
+    cases = [(None, "missing"), (RangeSample(9.0, 200, 5, 4000), "stale"),
+             (RangeSample(10.0, 2, 5, 4000), "out of range"), (RangeSample(10.0, None, 5, 4000), "no return")]
+    for sample, word in cases:
+        res = fusion.update(frame, sample, Attitude(10.0, 0.0, 0.0), 10.0)
+        assert res.state == "unfused" and word in res.reason and res.frame is frame
+
+
+def test_wild_laser_is_a_disagreement_not_a_correction():
+    fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    mount = Mount(pitch_deg=-10.0)
+    z = true_depth(World(1e6, []), INTR, mount, 2.0, 0.0, 0.0)
+    frame = DepthFrame(1.0, 1.1 * z, INTR, mount)
+    res = fusion.update(frame, RangeSample(1.0, 100, 5, 4000), Attitude(1.0, 0.0, 0.0), 1.0)  # half the truth
+    assert res.state in ("disagree", "unfused") and res.scale == 1.0
+    # The laser sits 5 cm below the body origin (mount_z_m), the camera at it: 195 cm is the truth.
+    good = fusion.update(frame, RangeSample(1.0, 195, 5, 4000), Attitude(1.0, 0.0, 0.0), 1.05)
+    assert good.state == "fused" and good.scale == pytest.approx(1.1, abs=0.005)
+    # A sudden 20 % jump against a confident estimate is refused; the held estimate stays applied.
+    for k in range(30):
+        t = 1.1 + k / 30
+        good = fusion.update(DepthFrame(t, 1.1 * z, INTR, mount), RangeSample(t, 195, 5, 4000),
+                             Attitude(t, 0, 0), t)
+    assert good.state == "fused" and good.confidence >= 0.5
+    jump = fusion.update(DepthFrame(2.2, 1.1 * z, INTR, mount), RangeSample(2.2, 160, 5, 4000),
+                         Attitude(2.2, 0, 0), 2.2)
+    assert jump.state == "disagree" and jump.scale == pytest.approx(good.scale)
+
+
+def test_disabled_passes_through():
+    fusion = ScaleFusion(FusionConfig(enabled=False), RangefinderConfig(), CameraConfig())
+    frame = DepthFrame(0.0, np.ones((45, 80), np.float32), SMALL)
+    res = fusion.update(frame, RangeSample(0.0, 200, 5, 4000), None, 0.0)
+    assert res.state == "unfused" and res.frame is frame and res.ground_mask.shape == (45, 80)
+
+
+# --- properties -----------------------------------------------------------------------------------
+LASER_FAULTS = st.sampled_from(["ok", "ok", "ok", "missing", "no_return", "stale", "too_far", "wild"])
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scale=st.floats(0.8, 1.25), faults=st.lists(LASER_FAULTS, min_size=5, max_size=25),
+       nan_frac=st.floats(0.0, 1.0), inf_px=st.booleans(), alt=st.floats(0.8, 6.0), seed=st.integers(0, 999))
+def test_dropouts_and_nan_never_crash_never_worse_than_unfused(scale, faults, nan_frac, inf_px, alt, seed):
+    rng = np.random.default_rng(seed)
+    mount = Mount(pitch_deg=-15.0)
+    rcfg = RangefinderConfig()
+    fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
+    z = true_depth(World(1e6, []), SMALL, mount, alt, 0.0, 0.0)
+    for i, fault in enumerate(faults):
+        t = i / 30.0
+        # Disparity noise in pixels shrinks with the image: 0.15 px at 640 wide is 0.019 px at 80.
+        cam = camera_depth(z, scale, 0.0, rng, sigma_d_px=0.15 * SMALL.fx / INTR.fx, holes=nan_frac, intr=SMALL)
+        if inf_px:
+            cam[0, :5] = -np.inf
+            cam[1, :5] = np.inf
+        truth_cm = int(round(laser_range_m(World(1e6, []), rcfg, alt, 0.0, 0.0) * 100))
+        sample = {"ok": RangeSample(t, truth_cm, 5, 4000), "missing": None,
+                  "no_return": RangeSample(t, None, 5, 4000), "stale": RangeSample(t - 5.0, truth_cm, 5, 4000),
+                  "too_far": RangeSample(t, 4100, 5, 4000),
+                  "wild": RangeSample(t, int(truth_cm * rng.choice([0.4, 2.5])), 5, 4000)}[fault]
+        frame = DepthFrame(t, cam, SMALL, mount)
+        res = fusion.update(frame, sample, Attitude(t, 0.0, 0.0), t)
+        out = res.frame.depth_m
+        assert out.shape == cam.shape and res.ground_mask.shape == cam.shape
+        assert res.state in ("fused", "holding", "disagree", "unfused")
+        assert 0.0 <= res.confidence <= 1.0 and math.isfinite(res.scale)
+        np.testing.assert_array_equal(np.isnan(out), np.isnan(cam))       # unknown stays unknown
+        np.testing.assert_array_equal(np.isposinf(out), np.isposinf(cam))
+        ok = np.isfinite(cam) & np.isfinite(z)
+        if ok.sum() >= 10:
+            fused_err = abs(float(np.median(out[ok] / z[ok])) - 1.0)
+            raw_err = abs(float(np.median(cam[ok] / z[ok])) - 1.0)
+            assert fused_err <= raw_err + 0.01, (fault, res.state, res.scale)
