@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("companion.config_cmd", "print the default configuration or the config reference"),
     "inspect": ("companion.logview", "summarise a run folder or any .tlog: tables, --plots, --json"),
     "replay": ("companion.replay", "re-run the pipeline on a recorded run and compare its messages"),
+    "train": ("companion.train", "train a depth enhancer and ship its weights with a model card"),
+    "eval": ("companion.evaluate", "score depth enhancers against ground truth (Middlebury or simulated)"),
 }
 
 

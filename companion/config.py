@@ -90,6 +90,9 @@ class EnhancerConfig:
     name: str = setting("default", "depth enhancer: 'default' = the best shipped one; see docs/models.md")
     device: str = setting("auto", "where learned models run", choices=("auto", "cpu", "cuda"))
     weights_dir: str = setting("", "folder with model weights; empty = the shipped models/")
+    confidence_min: float = setting(0.5, "enhanced pixels with a confidence below this are returned as NaN "
+                                         "(unknown)", lo=0.0, hi=1.0)
+    temporal_frames: int = setting(5, "frames the temporal filter looks back over", lo=2, hi=30)
 
 
 @dataclass(frozen=True)

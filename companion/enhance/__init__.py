@@ -1,0 +1,118 @@
+"""Depth enhancers behind one interface.
+
+    enh = make_enhancer(name, cfg)      # cfg: companion.config.EnhancerConfig
+    out = enh.enhance(frame)            # DepthFrame -> DepthFrame (same size, float32 depth_m)
+    enh.reset()                         # forget any history (temporal state)
+
+Every enhancer keeps unknown depth explicit: NaN = unknown, the source's -inf / +inf (too close / too
+far) pass through, and ``out.confidence`` (float32 HxW in [0, 1]) says how much each pixel is worth;
+a pixel whose confidence is below ``cfg.confidence_min`` is returned as NaN. Names: see
+:func:`enhancer_names` and docs/models.md; ``default`` is the one ``models/manifest.json`` names.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import EnhancerConfig
+from companion.errors import ConfigError, ModelError
+from companion.frame import DepthFrame
+
+from .classical import FillGuided, NoEnhancer, Photometric, Temporal, finish
+from .weights import load_weights, read_manifest, shipped_dir
+
+CLASSICAL = {"none": NoEnhancer, "fill-guided": FillGuided, "temporal": Temporal, "photometric": Photometric}
+LEARNED = ("paper-depth", "paper-stereo", "ours")
+
+
+def enhancer_names() -> list[str]:
+    """Every name ``make_enhancer`` accepts."""
+    return ["default", *CLASSICAL, *LEARNED]
+
+
+def weights_folder(cfg: EnhancerConfig) -> Path:
+    return Path(cfg.weights_dir) if cfg.weights_dir else shipped_dir()
+
+
+def default_name(cfg: EnhancerConfig | None = None) -> str:
+    """The enhancer ``default`` stands for: ``models/manifest.json``'s "default" (chosen on validation data)."""
+    cfg = cfg or EnhancerConfig()
+    name = read_manifest(weights_folder(cfg)).get("default", "none")
+    if name not in CLASSICAL and name not in LEARNED:
+        raise ModelError(f"'{weights_folder(cfg) / 'manifest.json'}' names default enhancer {name!r}, "
+                         f"which does not exist")
+    return name
+
+
+def pick_device(device: str):
+    import torch
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("enhancer.device = 'cuda' but torch sees no CUDA device")
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(device)
+
+
+class LearnedEnhancer:
+    """A shipped network (``paper-depth``, ``paper-stereo``, ``ours``) run on CPU or CUDA."""
+
+    def __init__(self, arch: str, cfg: EnhancerConfig | None = None, model=None) -> None:
+        import torch
+        from .models import ARCHITECTURES
+        self.name = arch
+        self.cfg = cfg or EnhancerConfig()
+        self.device = pick_device(self.cfg.device)
+        if model is None:
+            folder = weights_folder(self.cfg)
+            entry = read_manifest(folder)["models"].get(arch)
+            if entry is None:
+                raise ModelError(f"'{folder / 'manifest.json'}' lists no weights for '{arch}' "
+                                 f"(train them: companion train --model {arch} ...)")
+            model = ARCHITECTURES[arch]()
+            self.meta = load_weights(model, arch, folder / entry["file"], entry.get("sha256"))
+        else:
+            self.meta = {}
+        self.model = model.to(self.device).eval()
+        self._torch = torch
+
+    def reset(self) -> None:
+        pass
+
+    def _img(self, a: np.ndarray | None, shape):
+        if a is None:
+            return None
+        if a.shape != shape:
+            raise ConfigError(f"enhancer '{self.name}': image size {a.shape} differs from depth {shape}")
+        return self._torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32) / 255.0)[None, None].to(self.device)
+
+    def enhance(self, frame: DepthFrame) -> DepthFrame:
+        from .models import to_depth, to_inputs
+        torch = self._torch
+        d = np.asarray(frame.depth_m, np.float32)
+        depth_t = torch.from_numpy(np.ascontiguousarray(d))[None, None].to(self.device)
+        left = self._img(frame.left_grey, d.shape)
+        right = self._img(frame.right_grey, d.shape)
+        if self.name == "paper-stereo" and (left is None or right is None):
+            raise ConfigError("enhancer 'paper-stereo' needs the left and right images, and this depth source "
+                              "does not provide them (choose another enhancer.name)")
+        with torch.inference_mode():
+            inputs = to_inputs(self.name, depth_t, left, right)
+            depth, conf = to_depth(self.name, self.model(*inputs), inputs)
+        return finish(frame, depth[0, 0].float().cpu().numpy(), conf[0, 0].float().cpu().numpy(), self.cfg)
+
+
+def make_enhancer(name: str, cfg: EnhancerConfig | None = None):
+    """The enhancer called ``name`` (see :func:`enhancer_names`); ``default`` = the shipped best."""
+    cfg = cfg or EnhancerConfig()
+    if name == "default":
+        name = default_name(cfg)
+    if name in CLASSICAL:
+        return CLASSICAL[name](cfg)
+    if name in LEARNED:
+        return LearnedEnhancer(name, cfg)
+    raise ConfigError(f"enhancer.name = {name!r}: must be one of {', '.join(enhancer_names())}")
+
+
+__all__ = ["make_enhancer", "enhancer_names", "default_name", "LearnedEnhancer", "CLASSICAL", "LEARNED"]

@@ -1,0 +1,256 @@
+"""Classical enhancers: the baselines every learned model has to beat.
+
+All work on one DepthFrame and return a new one; NaN stays "unknown", the sources' -inf / +inf
+(too close / too far) pass through untouched, and every filled pixel carries a confidence (pixels
+below ``EnhancerConfig.confidence_min`` come back NaN).
+
+- ``none``        the input, unchanged.
+- ``fill-guided`` hole filling by normalised convolution at growing scales, then a joint bilateral
+                  filter in inverse depth whose range weights come from the grey image (edge-aware),
+                  with outliers against the local median removed first.
+- ``temporal``    per-pixel median over the last N frames (inverse depth); a measurement far from
+                  that median is replaced by it; reset on a size change, a time jump or ``reset()``.
+- ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
+                  both images (so left/right correspondence is kept), then SGBM again.
+"""
+
+from __future__ import annotations
+
+import math
+import cv2
+import numpy as np
+
+from companion.config import EnhancerConfig
+from companion.errors import ConfigError
+from companion.frame import DepthFrame
+
+
+def finite_mask(depth_m: np.ndarray) -> np.ndarray:
+    """True where the depth is a real measurement (finite and > 0)."""
+    return np.isfinite(depth_m) & (depth_m > 0)
+
+
+def finish(frame: DepthFrame, depth_m: np.ndarray, confidence: np.ndarray, cfg: EnhancerConfig) -> DepthFrame:
+    """Apply the confidence threshold and put the input's +-inf back; returns the new frame."""
+    out = depth_m.astype(np.float32, copy=True)
+    conf = np.clip(np.nan_to_num(confidence.astype(np.float32), nan=0.0), 0.0, 1.0)
+    out[(conf < cfg.confidence_min) | ~np.isfinite(out) | (out <= 0)] = np.nan
+    inf = np.isinf(frame.depth_m)
+    out[inf] = frame.depth_m[inf]
+    conf[~np.isfinite(out)] = 0.0
+    conf[inf] = 1.0
+    return frame.with_depth(out, conf)
+
+
+class NoEnhancer:
+    """``none``: the raw depth, as measured."""
+
+    name = "none"
+
+    def __init__(self, cfg: EnhancerConfig | None = None) -> None:
+        self.cfg = cfg or EnhancerConfig()
+
+    def enhance(self, frame: DepthFrame) -> DepthFrame:
+        return frame
+
+    def reset(self) -> None:
+        pass
+
+
+def normalized_fill(q: np.ndarray, m: np.ndarray, sizes=(5, 11, 21, 41),
+                    weights=(1.0, 0.85, 0.65, 0.45)) -> tuple[np.ndarray, np.ndarray]:
+    """Fill holes of q (float32 HxW, 0 where m == 0) by box-filtered normalised convolution.
+
+    Each hole pixel takes the mean of valid neighbours at the smallest window holding at least 10 %
+    valid pixels; its confidence is that window's weight (smaller window = more support).
+    Returns (filled q, confidence); measured pixels keep their value and confidence 1.
+    """
+    out = np.where(m, q, 0).astype(np.float32)
+    conf = m.astype(np.float32)
+    todo = ~m
+    mf = m.astype(np.float32)
+    qm = (q * mf).astype(np.float32)
+    for size, w in zip(sizes, weights):
+        if not todo.any():
+            break
+        num = cv2.boxFilter(qm, -1, (size, size), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(mf, -1, (size, size), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        ok = todo & (den >= 0.10)
+        out[ok] = num[ok] / den[ok]
+        conf[ok] = w * np.minimum(1.0, den[ok] / 0.25)
+        todo &= ~ok
+    return out, conf
+
+
+def joint_bilateral(q: np.ndarray, valid: np.ndarray, grey: np.ndarray, radius: int = 2, step: int = 2,
+                    sigma_grey: float = 12.0, sigma_rel: float = 0.08) -> np.ndarray:
+    """Edge-aware smoothing of q: weights from grey similarity and from q's own relative agreement."""
+    h, w = q.shape
+    pad = radius * step
+    qp = cv2.copyMakeBorder(q, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    vp = cv2.copyMakeBorder(valid.astype(np.float32), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    gp = cv2.copyMakeBorder(grey.astype(np.float32), pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    g0 = grey.astype(np.float32)
+    num = np.zeros_like(q)
+    den = np.zeros_like(q)
+    inv_g = -1.0 / (2 * sigma_grey ** 2)
+    inv_r = -1.0 / (2 * sigma_rel ** 2)
+    qsafe = np.maximum(q, 1e-6)
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            ys, xs = pad + dy * step, pad + dx * step
+            qn = qp[ys:ys + h, xs:xs + w]
+            vn = vp[ys:ys + h, xs:xs + w]
+            gn = gp[ys:ys + h, xs:xs + w]
+            spatial = math.exp(-(dx * dx + dy * dy) / (2.0 * radius * radius))
+            wgt = spatial * vn * np.exp(inv_g * (gn - g0) ** 2) * np.exp(inv_r * ((qn - q) / qsafe) ** 2)
+            num += wgt * qn
+            den += wgt
+    return np.where(den > 1e-6, num / np.maximum(den, 1e-6), q).astype(np.float32)
+
+
+def remove_outliers(q: np.ndarray, m: np.ndarray, size: int = 7, rel: float = 0.15) -> np.ndarray:
+    """Mask of measurements kept: those within ``rel`` of the median of valid neighbours.
+
+    The median is taken on the 8-bit-quantised log of q over valid pixels only (cv2.medianBlur).
+    """
+    if not m.any():
+        return m
+    logq = np.log(np.where(m, q, 1.0))
+    lo, hi = float(logq[m].min()), float(logq[m].max())
+    span = max(hi - lo, 1e-6)
+    code = np.where(m, 1 + np.round((logq - lo) / span * 253), 0).astype(np.uint8)
+    med = cv2.medianBlur(code, size).astype(np.float32)
+    med_logq = lo + (med - 1) / 253 * span
+    keep = m & (med > 0) & (np.abs(logq - med_logq) <= math.log1p(rel) + span / 253)
+    # Isolated valid pixels whose neighbourhood median is a hole are kept only if support exists.
+    return keep
+
+
+class FillGuided:
+    """``fill-guided``: outlier removal, normalised-convolution hole filling, grey-guided bilateral filter."""
+
+    name = "fill-guided"
+
+    def __init__(self, cfg: EnhancerConfig | None = None) -> None:
+        self.cfg = cfg or EnhancerConfig()
+
+    def enhance(self, frame: DepthFrame) -> DepthFrame:
+        d = frame.depth_m
+        m = finite_mask(d)
+        q = np.where(m, 1.0 / np.where(m, d, 1.0), 0.0).astype(np.float32)
+        m = remove_outliers(q, m)
+        q = np.where(m, q, 0.0).astype(np.float32)
+        filled, conf = normalized_fill(q, m)
+        has = conf > 0
+        if frame.left_grey is not None:
+            filled = joint_bilateral(filled, has, frame.left_grey)
+        with np.errstate(divide="ignore"):
+            depth = np.where(has, 1.0 / np.maximum(filled, 1e-6), np.nan).astype(np.float32)
+        return finish(frame, depth, conf, self.cfg)
+
+    def reset(self) -> None:
+        pass
+
+
+class Temporal:
+    """``temporal``: a recursive per-pixel filter over the last N frames, in inverse depth.
+
+    A measurement that agrees with the pixel's running estimate (within ``rel``) is averaged into
+    it (up to N frames: noise falls as 1/sqrt(n)); one that disagrees replaces it at once, so a new
+    obstacle is never delayed. A hole keeps the estimate of a pixel seen in at least two agreeing
+    frames, with a confidence that decays by 1/N per missing frame. O(1) per frame.
+    """
+
+    name = "temporal"
+
+    def __init__(self, cfg: EnhancerConfig | None = None, max_gap_s: float = 0.5, rel: float = 0.05) -> None:
+        self.cfg = cfg or EnhancerConfig()
+        self.max_gap_s = max_gap_s
+        self.rel = rel
+        self.reset()
+
+    def reset(self) -> None:
+        self._q: np.ndarray | None = None      # running inverse depth, NaN = none
+        self._n: np.ndarray | None = None      # agreeing frames behind it (float, decays in holes)
+        self._last_t: float | None = None
+
+    def enhance(self, frame: DepthFrame) -> DepthFrame:
+        d = frame.depth_m
+        if (self._q is not None and self._q.shape != d.shape) or (
+                self._last_t is not None and not (0.0 <= frame.t_s - self._last_t <= self.max_gap_s)):
+            self.reset()
+        self._last_t = frame.t_s
+        n_max = float(self.cfg.temporal_frames)
+        m = finite_mask(d)
+        q = np.where(m, 1.0 / np.where(m, d, 1.0), np.nan).astype(np.float32)
+        if self._q is None:
+            self._q, self._n = q.copy(), m.astype(np.float32)
+            return finish(frame, d.astype(np.float32), m.astype(np.float32), self.cfg)
+        qs, ns = self._q, self._n
+        with np.errstate(invalid="ignore"):
+            agree = m & (np.abs(q - qs) <= self.rel * qs)
+        new = m & ~agree
+        ns_a = np.minimum(ns + 1.0, n_max)
+        qs = np.where(agree, qs + (q - qs) / np.maximum(ns_a, 1.0), qs)
+        qs = np.where(new, q, qs)
+        ns = np.where(agree, ns_a, np.where(new, 1.0, np.maximum(ns - 1.0, 0.0)))
+        qs = np.where(ns > 0, qs, np.nan).astype(np.float32)
+        self._q, self._n = qs, ns.astype(np.float32)
+        conf = np.where(m, 1.0, np.where(ns >= 1.0, ns / n_max + 0.5 * (ns >= 2), 0.0)).astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = (1.0 / qs).astype(np.float32)
+        return finish(frame, depth, conf, self.cfg)
+
+
+class Photometric:
+    """``photometric``: denoise + CLAHE, identical on both images, then SGBM again.
+
+    The disparity search range comes from the frame's own valid depth (1st–99th percentile, with a
+    margin), or from the camera's 0.3–20 m when the frame has none. Needs ``left_grey``/``right_grey``.
+    """
+
+    name = "photometric"
+
+    def __init__(self, cfg: EnhancerConfig | None = None, min_depth_m: float = 0.3,
+                 max_depth_m: float = 20.0) -> None:
+        self.cfg = cfg or EnhancerConfig()
+        self.min_depth_m = min_depth_m
+        self.max_depth_m = max_depth_m
+        self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
+
+    def reset(self) -> None:
+        pass
+
+    def improve(self, image_u8: np.ndarray, noise_h: float) -> np.ndarray:
+        """The one photometric transform, applied identically to left and right."""
+        den = cv2.fastNlMeansDenoising(image_u8, None, h=noise_h, templateWindowSize=5, searchWindowSize=13)
+        return self._clahe.apply(den)
+
+    def enhance(self, frame: DepthFrame) -> DepthFrame:
+        from sitl.stereo import StereoParams, match_depth
+        if frame.left_grey is None or frame.right_grey is None:
+            raise ConfigError("enhancer 'photometric' needs the left and right images, and this depth "
+                              "source does not provide them (choose another enhancer.name)")
+        k = frame.intrinsics
+        fb = k.fx * k.baseline_m
+        m = finite_mask(frame.depth_m)
+        if m.sum() > 100:
+            disp = fb / frame.depth_m[m]
+            lo, hi = np.percentile(disp, [1, 99])
+            lo, hi = max(0.0, lo * 0.8 - 4), hi * 1.2 + 4
+        else:
+            lo, hi = fb / self.max_depth_m, fb / self.min_depth_m
+        min_disp = int(math.floor(lo))
+        num = int(min(256, math.ceil((hi - min_disp) / 16.0) * 16))
+        # Noise strength from the left image's high-frequency content (MAD of a Laplacian).
+        lap = cv2.Laplacian(frame.left_grey, cv2.CV_32F)
+        sigma = float(np.median(np.abs(lap - np.median(lap)))) * 1.4826 / math.sqrt(20.0)
+        h = float(np.clip(1.2 * sigma, 3.0, 30.0))
+        left, right = self.improve(frame.left_grey, h), self.improve(frame.right_grey, h)
+        params = StereoParams(num_disparities=max(16, num), min_disparity=min_disp, min_depth_m=0.05,
+                              max_depth_m=1000.0)
+        depth = match_depth(left, right, k.fx, k.baseline_m, params)
+        ok = finite_mask(depth)
+        depth[~ok] = np.nan
+        return finish(frame, depth, ok.astype(np.float32), self.cfg)

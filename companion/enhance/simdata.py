@@ -1,0 +1,78 @@
+"""Simulated training and evaluation samples from the simulator's scenes (sitl/scenes/*.toml).
+
+A ZED 2-like camera at 640x360 (fx = 251 px, 0.12 m baseline) is placed at a pose, the left and right
+views are ray cast (exact depth and albedo), exposed by the low-light sensor model at ``lux`` with
+one shared auto exposure, and matched with SGBM: the input is what the daemon would see, the truth
+is the exact ray-cast depth. Poses are drawn per scene from a seed, inside the scene's free space.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.frame import DepthFrame, Intrinsics
+
+from .data import Sample
+
+ZED_640x360 = Intrinsics(fx=264.0 * 640 / 672, fy=264.0 * 640 / 672, cx=319.5, cy=179.5,
+                         width=640, height=360, baseline_m=0.12)
+
+# x, y ranges (m, NED), yaw range (deg), camera height range (m) where each scene has free space.
+POSES = {"room": ((-0.5, 2.0), (-2.0, 2.0), (-45, 45), (0.8, 1.6)),
+         "corridor": ((-1.5, 10.0), (-0.5, 0.5), (-20, 20), (0.8, 1.6)),
+         "yard": ((-2.0, 4.0), (-2.0, 2.0), (-40, 40), (0.8, 2.0))}
+
+
+def world_from_cam(yaw_rad: float) -> np.ndarray:
+    """Rotation camera optical (x right, y down, z forward) -> NED world, level camera at ``yaw``."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    fwd = np.array([c, s, 0.0])
+    right = np.array([-s, c, 0.0])
+    down = np.array([0.0, 0.0, 1.0])
+    return np.stack([right, down, fwd], axis=1).astype(np.float32)
+
+
+def render_pair(scene, x_m: float, y_m: float, yaw_rad: float, height_m: float,
+                intr: Intrinsics = ZED_640x360):
+    """(true depth_m, left albedo, right albedo): float32 HxW each; depth +inf where nothing is hit."""
+    from sitl.raycast import render
+    rot = world_from_cam(yaw_rad)
+    pos = np.array([x_m, y_m, -height_m], np.float32)
+    depth, left, _ = render(scene, intr, rot, pos)
+    right_pos = pos + rot[:, 0] * np.float32(intr.baseline_m)
+    _, right, _ = render(scene, intr, rot, right_pos)
+    return depth, left, right
+
+
+def exposed_sample(depth_true: np.ndarray, left_albedo: np.ndarray, right_albedo: np.ndarray, lux: float,
+                   rng: np.random.Generator, intr: Intrinsics, name: str, t_s: float = 0.0,
+                   seq: int = 0, max_depth_m: float = 20.0) -> Sample:
+    """Expose a rendered pair at ``lux`` and match it: input in ZED conventions, truth NaN beyond range."""
+    from sitl.lowlight import LowLightCamera
+    from sitl.stereo import match_depth
+    left, right, _ = LowLightCamera().expose_pair(left_albedo, right_albedo, lux, rng)
+    depth = match_depth(left, right, intr.fx, intr.baseline_m)
+    gt = depth_true.astype(np.float32, copy=True)
+    gt[~np.isfinite(gt) | (gt > max_depth_m) | (gt <= 0)] = np.nan
+    frame = DepthFrame(t_s=t_s, depth_m=depth, intrinsics=intr, source=f"sim:{name}", seq=seq,
+                       left_grey=left, right_grey=right)
+    return Sample(frame, gt, name)
+
+
+def sim_samples(scene_name: str, count: int, lux_range: tuple[float, float], seed: int,
+                intr: Intrinsics = ZED_640x360) -> list[Sample]:
+    """``count`` samples of one built-in scene at random poses, lux log-uniform in ``lux_range``."""
+    from sitl.scene import get_scene
+    scene = get_scene(scene_name)
+    (x0, x1), (y0, y1), (a0, a1), (h0, h1) = POSES[scene_name]
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
+        yaw, h = math.radians(rng.uniform(a0, a1)), rng.uniform(h0, h1)
+        lux = float(math.exp(rng.uniform(math.log(lux_range[0]), math.log(lux_range[1]))))
+        depth, la, ra = render_pair(scene, x, y, yaw, h, intr)
+        out.append(exposed_sample(depth, la, ra, lux, rng, intr, f"{scene_name}-{seed}-{i}", seq=i))
+    return out

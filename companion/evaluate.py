@@ -1,0 +1,471 @@
+"""``companion eval``: score depth enhancers against ground truth, the way the autopilot would feel it.
+
+    companion eval --model default --data ../shared/data/middlebury2014 --split test --light 3 \
+        --json out.json --plots figs/
+    companion eval --all --data ../shared/data/middlebury2014 --split test --data sim:yard \
+        --light 3 --markdown docs/results.md
+
+DIR is a folder of Middlebury 2014 scenes (real images darkened with the simulator's sensor model at
+``--light`` lux, one shared exposure per pair, matched by SGBM with the scene's own calibration, at
+native size), a folder of simulator ``.npz`` pairs, or ``sim:NAME[,NAME]`` (ray-cast ZED views of
+sitl/scenes at poses drawn from ``--seed``). Every scene is fed to an enhancer as a short static
+sequence of ``--frames`` exposures (the enhancer is reset between scenes) and every frame is scored.
+
+Metrics (all pooled over pixels / sectors of every frame):
+- per true-depth band (0-2, 2-5.5, 5.5-10, 10-20 m): AbsRel, RMSE (m), delta<1.25, coverage (share of
+  ground-truth pixels with a finite enhanced depth) and pixels (ground-truth pixels); a band with no
+  ground truth has pixels 0 and nulls, a band with nothing covered has null errors;
+- sectors: the 72 OBSTACLE_DISTANCE values (companion.geometry, level camera, default
+  ObstacleConfig) from the enhanced depth against those from the true depth: mean |error| (cm) where
+  both see an obstacle; *dangerous* = truth has an obstacle and the output says free, or farther than
+  truth by more than max(10 %, 30 cm); *false obstacle* = output has an obstacle where truth is free or
+  nearer by more than the same margin; *unknown* = truth has an obstacle, the output has no data;
+- the study's screen protocol (simulator 'screen' scene, camera 1-7 m in 0.5 m steps in front of the
+  screen, 5x5 window at its centre, mean over ``--screen-frames`` frames, % error against the truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, DataError
+
+BANDS: dict[str, tuple[float, float]] = {"0-2": (0.0, 2.0), "2-5.5": (2.0, 5.5), "5.5-10": (5.5, 10.0),
+                                          "10-20": (10.0, 20.0)}
+ERR_BINS_M = np.array([0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.5, 7.0, 10.0, 15.0, 20.0])
+SCREEN_DISTANCES_M = tuple(1.0 + 0.5 * i for i in range(13))
+
+
+# ------------------------------------------------------------------------------------ pure metrics
+@dataclass
+class BandSums:
+    """Running sums for one band; ``result()`` gives the JSON numbers."""
+
+    pixels: int = 0
+    covered: int = 0
+    abs_rel: float = 0.0
+    sq_err: float = 0.0
+    within: int = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        """pred, gt: 1-D float arrays of the band's ground-truth pixels (pred NaN/inf = not covered)."""
+        self.pixels += int(gt.size)
+        ok = np.isfinite(pred) & (pred > 0)
+        p, g = pred[ok].astype(np.float64), gt[ok].astype(np.float64)
+        self.covered += int(ok.sum())
+        self.abs_rel += float(np.sum(np.abs(p - g) / g))
+        self.sq_err += float(np.sum((p - g) ** 2))
+        self.within += int(np.sum(np.maximum(p / g, g / p) < 1.25))
+
+    def result(self) -> dict:
+        if self.pixels == 0:
+            return {"absrel": None, "rmse": None, "delta125": None, "coverage": None, "pixels": 0}
+        n = self.covered
+        return {"absrel": self.abs_rel / n if n else None, "rmse": math.sqrt(self.sq_err / n) if n else None,
+                "delta125": self.within / n if n else None, "coverage": n / self.pixels, "pixels": self.pixels}
+
+
+def band_metrics(pred_m: np.ndarray, gt_m: np.ndarray, sums: dict[str, BandSums] | None = None) -> dict[str, BandSums]:
+    """Add one image (pred, gt float HxW; gt NaN = no truth) to per-band sums (bands by TRUE depth)."""
+    sums = sums if sums is not None else {k: BandSums() for k in BANDS}
+    g = gt_m.ravel()
+    p = pred_m.ravel()
+    ok = np.isfinite(g) & (g > 0)
+    for name, (lo, hi) in BANDS.items():
+        sel = ok & (g >= lo) & (g < hi) if name != "10-20" else ok & (g >= lo) & (g <= hi)
+        sums[name].add(p[sel], g[sel])
+    return sums
+
+
+@dataclass
+class SectorSums:
+    truth_obstacle: int = 0
+    truth_observed: int = 0
+    both_obstacle: int = 0
+    abs_err_cm: float = 0.0
+    dangerous: int = 0
+    false_obstacle: int = 0
+    unknown: int = 0
+    frames: int = 0
+
+    def add(self, pred_cm: np.ndarray, true_cm: np.ndarray, max_cm: int) -> None:
+        """One frame's 72 values each (uint16; 65535 unobserved, max + 1 free)."""
+        pred = pred_cm.astype(np.int64)
+        true = true_cm.astype(np.int64)
+        unobs, free = 65535, max_cm + 1
+        t_obs = true != unobs
+        t_obst = t_obs & (true <= max_cm)
+        p_obst = pred <= max_cm
+        margin = np.maximum(0.1 * true, 30.0)
+        both = t_obst & p_obst
+        self.frames += 1
+        self.truth_observed += int(t_obs.sum())
+        self.truth_obstacle += int(t_obst.sum())
+        self.both_obstacle += int(both.sum())
+        self.abs_err_cm += float(np.abs(pred[both] - true[both]).sum())
+        self.dangerous += int((t_obst & ((pred == free) | (p_obst & (pred - true > margin)))).sum())
+        self.false_obstacle += int((t_obs & p_obst & ((true == free) | (true - pred > margin))).sum())
+        self.unknown += int((t_obst & (pred == unobs)).sum())
+
+    def result(self) -> dict:
+        def rate(a, b):
+            return a / b if b else None
+        return {"mean_error_cm": rate(self.abs_err_cm, self.both_obstacle),
+                "dangerous_rate": rate(self.dangerous, self.truth_obstacle),
+                "false_obstacle_rate": rate(self.false_obstacle, self.truth_observed),
+                "unknown_rate": rate(self.unknown, self.truth_obstacle),
+                "dangerous": self.dangerous, "false_obstacles": self.false_obstacle,
+                "truth_obstacle_sectors": self.truth_obstacle, "truth_observed_sectors": self.truth_observed,
+                "frames": self.frames}
+
+
+def window_mean(depth_m: np.ndarray, row: int, col: int, half: int = 2) -> float | None:
+    """Mean of the finite values in the (2 half + 1)^2 window centred at (row, col); None if none."""
+    win = depth_m[row - half:row + half + 1, col - half:col + half + 1]
+    ok = np.isfinite(win) & (win > 0)
+    return float(win[ok].mean()) if ok.any() else None
+
+
+@dataclass
+class ScreenSums:
+    means: list[float] = field(default_factory=list)
+    frames: int = 0
+
+    def add(self, value: float | None) -> None:
+        self.frames += 1
+        if value is not None:
+            self.means.append(value)
+
+    def result(self, distance_m: float) -> dict:
+        if not self.means:
+            return {"distance_m": distance_m, "mean_m": None, "error_pct": None, "frames_valid": 0,
+                    "frames": self.frames}
+        m = float(np.mean(self.means))
+        return {"distance_m": distance_m, "mean_m": m, "error_pct": abs(m - distance_m) / distance_m * 100.0,
+                "frames_valid": len(self.means), "frames": self.frames}
+
+
+@dataclass
+class ErrByDepth:
+    """AbsRel and coverage per true-depth bin, for the error-by-distance plot."""
+
+    err: np.ndarray = field(default_factory=lambda: np.zeros(len(ERR_BINS_M) - 1))
+    covered: np.ndarray = field(default_factory=lambda: np.zeros(len(ERR_BINS_M) - 1))
+    pixels: np.ndarray = field(default_factory=lambda: np.zeros(len(ERR_BINS_M) - 1))
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        ok = np.isfinite(gt) & (gt > 0)
+        g, p = gt[ok], pred[ok]
+        b = np.clip(np.digitize(g, ERR_BINS_M) - 1, 0, len(ERR_BINS_M) - 2)
+        np.add.at(self.pixels, b, 1)
+        c = np.isfinite(p) & (p > 0)
+        np.add.at(self.covered, b[c], 1)
+        np.add.at(self.err, b[c], np.abs(p[c] - g[c]) / g[c])
+
+
+@dataclass
+class Scores:
+    """Everything accumulated for one enhancer."""
+
+    model: str
+    bands: dict[str, BandSums] = field(default_factory=lambda: {k: BandSums() for k in BANDS})
+    sectors: SectorSums = field(default_factory=SectorSums)
+    screen: dict[float, ScreenSums] = field(default_factory=dict)
+    by_depth: ErrByDepth = field(default_factory=ErrByDepth)
+    seconds: float = 0.0
+    frames: int = 0
+
+    def result(self) -> dict:
+        return {"model": self.model, "bands": {k: v.result() for k, v in self.bands.items()},
+                "sectors": self.sectors.result(),
+                "screen": [self.screen[d].result(d) for d in sorted(self.screen)],
+                "ms_per_frame": 1000.0 * self.seconds / self.frames if self.frames else None,
+                "frames": self.frames}
+
+
+# ------------------------------------------------------------------------------------ data sources
+def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: int, sim_views: int):
+    """Yield (scene name, [Sample, ...]) sequences for one --data value (generated lazily)."""
+    from .enhance.data import (MIDDLEBURY_TEST, MIDDLEBURY_TRAIN, is_sim_dataset, load_scene,
+                               load_sim_samples, lowlight_sample, scene_folders)
+    if spec.startswith("sim:"):
+        from .enhance.simdata import POSES, sim_samples
+        for k, name in enumerate(n for n in spec[4:].split(",") if n):
+            if name not in POSES:
+                raise DataError(f"--data {spec}: unknown simulated scene '{name}' (known: {', '.join(POSES)})")
+            # Seeds far from training's (seed * 1000 + ...) so evaluation views are new ones.
+            for i, s in enumerate(sim_samples(name, sim_views, (light_lux, light_lux), 900001 + 31 * seed + k)):
+                yield f"sim:{name}:{i}", [s]
+        return
+    root = Path(spec)
+    if is_sim_dataset(root):
+        for s in load_sim_samples(root):
+            yield s.name, [s]
+        return
+    names = {"test": MIDDLEBURY_TEST, "train": MIDDLEBURY_TRAIN, "all": None}[split]
+    folders = scene_folders(root, names)
+    if not folders:
+        raise DataError(f"--data '{root}': no Middlebury 2014 scenes (split '{split}') and no simulator pairs")
+    for i, folder in enumerate(folders):
+        scene = load_scene(folder)
+        rng = np.random.default_rng([seed, 4241, i])
+        yield scene.name, [lowlight_sample(scene, light_lux, rng, t_s=j / 30.0, seq=j) for j in range(frames)]
+
+
+def screen_sequences(light_lux: float, frames: int, seed: int):
+    """Yield (distance_m, frame generator) for the study's screen protocol in the simulator."""
+    from sitl.lowlight import LowLightCamera
+    from sitl.scene import get_scene
+    from sitl.stereo import match_depth
+    from .enhance.simdata import ZED_640x360, render_pair
+    from .frame import DepthFrame
+    scene = get_scene("screen")
+    cam = LowLightCamera()
+    intr = ZED_640x360
+    for k, d in enumerate(SCREEN_DISTANCES_M):
+        depth, la, ra = render_pair(scene, 8.0 - d, 0.0, 0.0, 1.0, intr)
+
+        def gen(la=la, ra=ra, k=k):
+            rng = np.random.default_rng([seed, 150, k])
+            for j in range(frames):
+                left, right, _ = cam.expose_pair(la, ra, light_lux, rng)
+                z = match_depth(left, right, intr.fx, intr.baseline_m)
+                yield DepthFrame(t_s=j / 30.0, depth_m=z, intrinsics=intr, source="sim:screen", seq=j,
+                                 left_grey=left, right_grey=right)
+        yield d, depth, gen()
+
+
+# ------------------------------------------------------------------------------------ the run
+def _sectors(depth_m: np.ndarray, intr, layout_cache: dict):
+    from .config import ObstacleConfig
+    from .frame import Mount
+    from .geometry import make_layout, obstacle_distances_cm
+    key = (intr.width, intr.height, intr.fx, intr.cx, intr.cy)
+    if key not in layout_cache:
+        layout_cache[key] = make_layout("fov", [(intr, Mount())])
+    cfg = ObstacleConfig()
+    return obstacle_distances_cm(depth_m, intr, Mount(), 0.0, 0.0, layout_cache[key], cfg), cfg.max_distance_cm
+
+
+def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str = "all", frames: int = 3,
+             seed: int = 0, screen_frames: int = 150, sim_views: int = 4, cfg=None, plots: Path | None = None,
+             log=print) -> list[dict]:
+    """Run every enhancer in ``names`` over the same frames; returns one result dict per enhancer."""
+    from tqdm import tqdm
+    from .config import EnhancerConfig
+    from .enhance import make_enhancer
+    cfg = cfg or EnhancerConfig()
+    enhancers = [make_enhancer(n, cfg) for n in names]
+    scores = [Scores(n) for n in names]
+    layouts: dict = {}
+    examples: list[tuple[str, object, np.ndarray, list[np.ndarray]]] = []
+    for spec in specs:
+        for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, seed, sim_views),
+                                    desc=f"eval {spec}", leave=False, disable=None):
+            for e in enhancers:
+                e.reset()
+            for j, sample in enumerate(seq):
+                true_cm, max_cm = _sectors(sample.gt_depth_m, sample.frame.intrinsics, layouts)
+                outs = []
+                for e, sc in zip(enhancers, scores):
+                    t0 = time.perf_counter()
+                    out = e.enhance(sample.frame)
+                    sc.seconds += time.perf_counter() - t0
+                    sc.frames += 1
+                    band_metrics(out.depth_m, sample.gt_depth_m, sc.bands)
+                    sc.by_depth.add(out.depth_m, sample.gt_depth_m)
+                    pred_cm, _ = _sectors(out.depth_m, sample.frame.intrinsics, layouts)
+                    sc.sectors.add(pred_cm, true_cm, max_cm)
+                    outs.append(out.depth_m)
+                if j == len(seq) - 1 and plots is not None:
+                    examples.append((scene_name, sample, sample.gt_depth_m, outs))
+    if screen_frames > 0:
+        for d, _true, gen in tqdm(screen_sequences(light_lux, screen_frames, seed), total=len(SCREEN_DISTANCES_M),
+                                  desc="screen protocol", leave=False, disable=None):
+            for e in enhancers:
+                e.reset()
+            row, col = int(round(_true.shape[0] / 2 - 0.5)), int(round(_true.shape[1] / 2 - 0.5))
+            for sc in scores:
+                sc.screen[d] = ScreenSums()
+            for frame in gen:
+                for e, sc in zip(enhancers, scores):
+                    sc.screen[d].add(window_mean(e.enhance(frame).depth_m, row, col))
+    results = [s.result() for s in scores]
+    for r, s in zip(results, scores):
+        r["light_lux"] = light_lux
+        r["data"] = specs
+        r["split"] = split
+        r["by_depth"] = {"bins_m": ERR_BINS_M.tolist(),
+                         "absrel": [float(e / c) if c else None for e, c in zip(s.by_depth.err, s.by_depth.covered)],
+                         "coverage": [float(c / p) if p else None for c, p in zip(s.by_depth.covered,
+                                                                                 s.by_depth.pixels)]}
+    if plots is not None:
+        write_plots(plots, names, results, examples)
+    return results
+
+
+# ------------------------------------------------------------------------------------ output
+def write_plots(folder: Path, names: list[str], results: list[dict], examples) -> None:
+    """Error heat maps (per scene: image, truth, each output's relative error) and error by distance."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for scene_name, sample, gt, outs in examples[:12]:
+        n = len(outs)
+        fig, axes = plt.subplots(2, n + 1, figsize=(3.2 * (n + 1), 5.2), squeeze=False)
+        vmax = float(np.nanpercentile(gt, 99)) if np.isfinite(gt).any() else 10.0
+        axes[0, 0].imshow(sample.frame.left_grey if sample.frame.left_grey is not None else gt, cmap="gray")
+        axes[0, 0].set_title("left (low light)")
+        axes[1, 0].imshow(gt, cmap="turbo", vmin=0, vmax=vmax)
+        axes[1, 0].set_title("true depth")
+        for i, (name, d) in enumerate(zip(names, outs), start=1):
+            axes[0, i].imshow(np.where(np.isfinite(d), d, np.nan), cmap="turbo", vmin=0, vmax=vmax)
+            axes[0, i].set_title(f"{name}")
+            with np.errstate(invalid="ignore"):
+                rel = np.abs(d - gt) / gt
+            im = axes[1, i].imshow(rel, cmap="magma", vmin=0, vmax=0.3)
+            axes[1, i].set_title("|error| / truth (white: none)")
+        for a in axes.ravel():
+            a.set_xticks([])
+            a.set_yticks([])
+        fig.colorbar(im, ax=axes[1, :].tolist(), shrink=0.7, label="relative error")
+        safe = scene_name.replace(":", "_").replace("/", "_")
+        fig.savefig(folder / f"heatmap_{safe}.png", dpi=80)
+        plt.close(fig)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    for r in results:
+        bins = np.array(r["by_depth"]["bins_m"])
+        mid = 0.5 * (bins[1:] + bins[:-1])
+        ar = np.array([np.nan if v is None else v for v in r["by_depth"]["absrel"]])
+        cov = np.array([np.nan if v is None else v for v in r["by_depth"]["coverage"]])
+        a1.plot(mid, ar, marker="o", label=r["model"])
+        a2.plot(mid, cov, marker="o", label=r["model"])
+    a1.set_xlabel("true depth (m)")
+    a1.set_ylabel("AbsRel")
+    a2.set_xlabel("true depth (m)")
+    a2.set_ylabel("coverage")
+    a1.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(folder / "error_by_distance.png", dpi=90)
+    plt.close(fig)
+    if any(r["screen"] for r in results):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in results:
+            xs = [s["distance_m"] for s in r["screen"]]
+            ys = [np.nan if s["error_pct"] is None else s["error_pct"] for s in r["screen"]]
+            ax.plot(xs, ys, marker="o", label=r["model"])
+        ax.set_xlabel("screen distance (m)")
+        ax.set_ylabel("error of the 5x5 window mean (%)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(folder / "screen_protocol.png", dpi=90)
+        plt.close(fig)
+
+
+def _fmt(v, digits=3, pct=False):
+    if v is None:
+        return "–"
+    return f"{100 * v:.1f}" if pct else f"{v:.{digits}f}"
+
+
+def markdown_table(title: str, results: list[dict]) -> list[str]:
+    """One results section: per band AbsRel / coverage, sectors, screen mean error."""
+    lines = [f"### {title}", "",
+             "| enhancer | " + " | ".join(f"AbsRel {b}" for b in BANDS) + " | " +
+             " | ".join(f"cov. {b} %" for b in BANDS) + " | δ<1.25 all % | sector err cm | dangerous % | "
+             "false obst. % | unknown % | screen err % | ms/frame |",
+             "| --- " * (4 + 2 * len(BANDS) + 7) + "|"]
+    for r in results:
+        b = r["bands"]
+        tot_w = sum((b[k]["pixels"] or 0) * (b[k]["coverage"] or 0) for k in BANDS)
+        d_all = (sum((b[k]["delta125"] or 0) * (b[k]["pixels"] or 0) * (b[k]["coverage"] or 0) for k in BANDS)
+                 / tot_w) if tot_w else None
+        s = r["sectors"]
+        scr = [x["error_pct"] for x in r["screen"] if x["error_pct"] is not None]
+        lines.append("| " + " | ".join(
+            [f"`{r['model']}`"] + [_fmt(b[k]["absrel"]) for k in BANDS] +
+            [_fmt(b[k]["coverage"], pct=True) for k in BANDS] +
+            [_fmt(d_all, pct=True), _fmt(s["mean_error_cm"], 1), _fmt(s["dangerous_rate"], pct=True),
+             _fmt(s["false_obstacle_rate"], pct=True), _fmt(s["unknown_rate"], pct=True),
+             f"{np.mean(scr):.1f} ({len(scr)}/{len(r['screen'])})" if r["screen"] else "–",
+             _fmt(r["ms_per_frame"], 1)]) + " |")
+    pix = results[0]["bands"] if results else {}
+    lines += ["", "Ground-truth pixels per band: " + ", ".join(f"{k}: {pix[k]['pixels']}" for k in BANDS), ""]
+    return lines
+
+
+def screen_table(results: list[dict]) -> list[str]:
+    if not results or not results[0]["screen"]:
+        return []
+    ds = [x["distance_m"] for x in results[0]["screen"]]
+    lines = ["| enhancer | " + " | ".join(f"{d:g} m" for d in ds) + " |", "| --- " * (len(ds) + 1) + "|"]
+    for r in results:
+        lines.append(f"| `{r['model']}` | " + " | ".join(
+            "–" if x["error_pct"] is None else f"{x['error_pct']:.1f}" for x in r["screen"]) + " |")
+    return lines + [""]
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default=None, help="enhancer name (see docs/models.md); 'default' = the daemon's")
+    p.add_argument("--all", action="store_true", help="every enhancer, on the same frames")
+    p.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="Middlebury 2014 folder, simulator .npz folder, or sim:yard,room (repeatable)")
+    p.add_argument("--split", default="all", choices=("all", "train", "test"),
+                   help="Middlebury scenes to use (the fixed train/test split of shared/data)")
+    p.add_argument("--light", type=float, default=3.0, metavar="LUX", help="simulated illumination")
+    p.add_argument("--frames", type=int, default=3, help="exposures per Middlebury scene (a static sequence)")
+    p.add_argument("--sim-views", type=int, default=4, help="views per simulated scene")
+    p.add_argument("--screen-frames", type=int, default=150, help="frames per screen distance; 0 = skip")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", default=None, metavar="OUT")
+    p.add_argument("--plots", default=None, metavar="DIR")
+    p.add_argument("--markdown", default=None, metavar="PATH",
+                   help="write the results table (docs/results.md) for these runs")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from .config import EnhancerConfig
+    from .enhance import default_name, enhancer_names
+    torch.set_num_threads(args.threads)
+    if args.all:
+        names = [n for n in enhancer_names() if n != "default"]
+    elif args.model:
+        names = [args.model]
+    else:
+        raise ConfigError("give --model NAME or --all")
+    if args.light < 0 or not math.isfinite(args.light):
+        raise ConfigError(f"--light {args.light}: must be a finite number of lux >= 0")
+    cfg = EnhancerConfig(device=args.device)
+    t0 = time.time()
+    results = evaluate(names, args.data, args.light, split=args.split, frames=args.frames, seed=args.seed,
+                       screen_frames=args.screen_frames, sim_views=args.sim_views, cfg=cfg,
+                       plots=Path(args.plots) if args.plots else None)
+    for r in results:
+        if r["model"] == "default":
+            r["resolves_to"] = default_name(cfg)
+    for r in results:
+        bands = ", ".join(f"{k}: AbsRel {_fmt(v['absrel'])} cov {_fmt(v['coverage'], pct=True)}%"
+                          for k, v in r["bands"].items() if v["pixels"])
+        s = r["sectors"]
+        print(f"{r['model']:>13}  {bands}  | sectors err {_fmt(s['mean_error_cm'], 1)} cm, dangerous "
+              f"{_fmt(s['dangerous_rate'], pct=True)}%, false {_fmt(s['false_obstacle_rate'], pct=True)}%")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=1) + "\n")
+    if args.markdown:
+        title = f"{', '.join(args.data)} (split {args.split}), {args.light:g} lux"
+        Path(args.markdown).write_text("\n".join(markdown_table(title, results) + screen_table(results)))
+    print(f"evaluated {len(names)} enhancer(s) in {time.time() - t0:.0f} s")
+    return 0

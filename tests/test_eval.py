@@ -1,0 +1,98 @@
+"""Evaluation metrics against hand-computed values, and the JSON the command writes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.evaluate import BANDS, SectorSums, ScreenSums, band_metrics, window_mean
+
+MB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury2014"
+
+
+def test_band_metrics_by_hand():
+    gt = np.array([[1.0, 1.0, 4.0, 4.0], [8.0, np.nan, 12.0, 1.5]], np.float32)
+    pred = np.array([[1.1, np.nan, 3.0, 4.0], [8.0, 5.0, np.inf, 1.5]], np.float32)
+    r = {k: v.result() for k, v in band_metrics(pred, gt).items()}
+    # 0-2: gt 1, 1, 1.5 -> covered 1.1 (err .1), 1.5 (0): AbsRel (0.1 + 0) / 2, coverage 2/3
+    assert r["0-2"]["pixels"] == 3 and r["0-2"]["coverage"] == pytest.approx(2 / 3)
+    assert r["0-2"]["absrel"] == pytest.approx(0.05, abs=1e-6)
+    assert r["0-2"]["rmse"] == pytest.approx(math.sqrt(0.01 / 2), abs=1e-6)
+    assert r["0-2"]["delta125"] == 1.0
+    # 2-5.5: 4 -> 3 (|e|/g = .25, ratio 1.333 > 1.25) and 4 -> 4
+    assert r["2-5.5"]["absrel"] == pytest.approx(0.125) and r["2-5.5"]["delta125"] == 0.5
+    assert r["2-5.5"]["rmse"] == pytest.approx(math.sqrt(0.5))
+    assert r["5.5-10"] == {"absrel": 0.0, "rmse": 0.0, "delta125": 1.0, "coverage": 1.0, "pixels": 1}
+    # 10-20: one GT pixel, predicted +inf (too far): not covered, errors null
+    assert r["10-20"] == {"absrel": None, "rmse": None, "delta125": None, "coverage": 0.0, "pixels": 1}
+
+
+def test_band_without_ground_truth_is_null():
+    r = {k: v.result() for k, v in band_metrics(np.ones((2, 2)), np.ones((2, 2))).items()}
+    assert r["10-20"] == {"absrel": None, "rmse": None, "delta125": None, "coverage": None, "pixels": 0}
+
+
+def test_sector_metrics_by_hand():
+    max_cm = 2000
+    free, unk = max_cm + 1, 65535
+    true = np.full(72, unk, np.int64)
+    pred = np.full(72, unk, np.int64)
+    true[:6] = [500, 500, 500, 100, free, 300]
+    pred[:6] = [520, 600, free, 150, 800, unk]
+    # 0: err 20, fine.  1: +100 > max(50, 30): dangerous.  2: free over an obstacle: dangerous.
+    # 3: +50 > max(10, 30): dangerous.  4: obstacle where free: false obstacle.  5: unknown.
+    s = SectorSums()
+    s.add(pred.astype(np.uint16), true.astype(np.uint16), max_cm)
+    r = s.result()
+    assert r["truth_obstacle_sectors"] == 5 and r["truth_observed_sectors"] == 6
+    assert r["dangerous"] == 3 and r["dangerous_rate"] == pytest.approx(3 / 5)
+    assert r["false_obstacles"] == 1 and r["false_obstacle_rate"] == pytest.approx(1 / 6)
+    assert r["mean_error_cm"] == pytest.approx((20 + 100 + 50) / 3)
+    assert r["unknown_rate"] == pytest.approx(1 / 5)
+    near = SectorSums()
+    near.add(np.array([400] + [unk] * 71, np.uint16), np.array([500] + [unk] * 71, np.uint16), max_cm)
+    assert near.result()["false_obstacles"] == 1 and near.result()["dangerous"] == 0
+
+
+def test_window_and_screen_means():
+    d = np.full((9, 9), 2.0, np.float32)
+    d[4, 4] = np.nan
+    d[3, 3] = 4.0
+    assert window_mean(d, 4, 4) == pytest.approx((23 * 2.0 + 4.0) / 24)
+    assert window_mean(np.full((9, 9), np.nan), 4, 4) is None
+    s = ScreenSums()
+    for v in (1.9, 2.1, None, 2.3):
+        s.add(v)
+    r = s.result(2.0)
+    assert r["mean_m"] == pytest.approx(2.1) and r["error_pct"] == pytest.approx(5.0)
+    assert r["frames_valid"] == 3 and r["frames"] == 4
+
+
+def test_eval_command_writes_the_json_schema(tmp_path):
+    (tmp_path / "mb").mkdir()
+    (tmp_path / "mb" / "ArtL").symlink_to(MB / "ArtL", target_is_directory=True)
+    out = tmp_path / "r.json"
+    rc = main(["eval", "--model", "none", "--data", str(tmp_path / "mb"), "--light", "5", "--frames", "1",
+               "--screen-frames", "1", "--json", str(out), "--plots", str(tmp_path / "plots")])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["model"] == "none" and set(r["bands"]) == set(BANDS)
+    for b in r["bands"].values():
+        assert set(b) >= {"absrel", "rmse", "delta125", "coverage", "pixels"}
+    assert r["bands"]["10-20"]["pixels"] == 0 and r["bands"]["10-20"]["absrel"] is None
+    assert r["bands"]["0-2"]["pixels"] > 1000 and 0 < r["bands"]["0-2"]["coverage"] < 1
+    assert set(r["sectors"]) >= {"mean_error_cm", "dangerous_rate", "false_obstacle_rate"}
+    assert [s["distance_m"] for s in r["screen"]] == [1.0 + 0.5 * i for i in range(13)]
+    assert all(set(s) >= {"distance_m", "mean_m", "error_pct"} for s in r["screen"])
+    assert (tmp_path / "plots" / "error_by_distance.png").stat().st_size > 1000
+    assert (tmp_path / "plots" / "heatmap_ArtL.png").is_file()
+
+
+def test_eval_refuses_a_folder_without_scenes(tmp_path, capsys):
+    assert main(["eval", "--model", "none", "--data", str(tmp_path), "--screen-frames", "0"]) == 2
+    assert "no Middlebury 2014 scenes" in capsys.readouterr().err
