@@ -85,6 +85,7 @@ _REQUEST_RETRY_S = 1.0
 _ATTITUDE_WATCHDOG_S = 2.0
 _HEARTBEAT_GAP_S = 1.8       # autopilots beat at 1 Hz: a longer gap means it was silent or rebooted
 _REJECTED_RETRY_S = 5.0
+_ECHO_MAX_AGE_S = 2.0
 _HISTORY_S = 5.0
 _BACKOFF_FIRST_S = 0.1
 _BACKOFF_MAX_S = 5.0
@@ -285,6 +286,8 @@ class LinkStatus:
     timesync_rtt_s: float | None
     timesync_samples: int
     intervals_acked: tuple[str, ...]      # message names whose SET_MESSAGE_INTERVAL was accepted
+    proximity_echo_cm: tuple[int | None, ...]  # ArduPilot's sectors 0-7 echoed as DISTANCE_SENSOR
+                                          # orientation 0-7 (None = not echoed in the last 2 s)
     reboots: int                          # autopilot reboots detected
     system_status: int                    # the MAV_STATE our heartbeat carries
     tx: int
@@ -323,6 +326,7 @@ class _State:
     ts_samples: collections.deque = field(default_factory=lambda: collections.deque(maxlen=8))
     ts_pending: collections.OrderedDict = field(default_factory=collections.OrderedDict)
     last_attitude_rx_s: float | None = None
+    echo: dict = field(default_factory=dict)   # orientation 0-7 -> (cm, companion time)
     attitude_count: int = 0
     reboots: int = 0
 
@@ -523,7 +527,10 @@ class MavlinkLink:
                 time_unix_usec=st.time_unix_usec,
                 timesync_offset_s=None if st.offset_ns is None else st.offset_ns * 1e-9,
                 timesync_rtt_s=None if st.rtt_ns is None else st.rtt_ns * 1e-9,
-                timesync_samples=samples, intervals_acked=acked, reboots=st.reboots,
+                timesync_samples=samples, intervals_acked=acked,
+                proximity_echo_cm=tuple(st.echo[k][0] if k in st.echo and now - st.echo[k][1] < _ECHO_MAX_AGE_S
+                                        else None for k in range(8)),
+                reboots=st.reboots,
                 system_status=self._system_status,
                 tx=c.get("tx", 0), rx=c.get("rx", 0), tx_bytes=c.get("tx_bytes", 0),
                 rx_bytes=c.get("rx_bytes", 0), rx_errors=c.get("rx_errors", 0),
@@ -749,6 +756,9 @@ class MavlinkLink:
                 self._st.time_unix_usec = int(msg.time_unix_usec) or None
             return now
         if mtype == "DISTANCE_SENSOR":
+            if msg.orientation <= 7 and src[1] == _AUTOPILOT_COMPID:
+                with self._state_lock:
+                    self._st.echo[int(msg.orientation)] = (int(msg.current_distance), now)
             return self._map_boot_ms(msg.time_boot_ms, now)
         return now
 

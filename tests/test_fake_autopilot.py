@@ -123,6 +123,8 @@ def test_full_session(pair):
         assert prox["sectors_m"][0] == pytest.approx(3.0)
         # ArduPilot echoes its sector 0 back as DISTANCE_SENSOR orientation 0
         assert wait(lambda: (0, 300) in echoes, 2.0)
+        assert wait(lambda: link.status().proximity_echo_cm[0] == 300, 2.0)
+        assert link.status().proximity_echo_cm[4] is None
     else:
         assert prox["bins_cm"][0] == 300 and prox["observed_bins"] == 5
 

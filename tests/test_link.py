@@ -336,3 +336,36 @@ def test_threads_stop_on_close(peer):
     link.close()
     assert not any(t.is_alive() for t in threads)
     assert threading.active_count() >= 1
+
+
+def test_tcp_client_talks_and_reconnects_after_the_server_drops_it():
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(2)
+    srv.settimeout(3.0)
+    port = srv.getsockname()[1]
+    ap, parser = new_mav(1, 1), new_mav(0, 0)
+    hb = bytes(ap.heartbeat_encode(2, 3, 0, 0, 3).pack(ap))
+    link = MavlinkLink(LinkConfig(url=f"tcp:127.0.0.1:{port}")).open()
+    try:
+        conn, _ = srv.accept()
+        conn.sendall(hb)
+        assert link.wait_connected(2.0)
+        conn.settimeout(2.0)
+        got = []
+        while not any(m.get_type() == "HEARTBEAT" for m in got):   # tcp: the link speaks first
+            got += parser.parse_buffer(conn.recv(4096)) or []
+        conn.close()                                   # the server drops us
+        n = link.status().autopilot_heartbeats
+        conn2, _ = srv.accept()                        # ... and the link comes back by itself
+        conn2.sendall(hb)
+        deadline = time.monotonic() + 2
+        while link.status().autopilot_heartbeats <= n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        st = link.status()
+        assert st.autopilot_heartbeats > n and st.reconnects >= 1 and st.port_errors >= 1
+        conn2.close()
+    finally:
+        link.close()
+        srv.close()
