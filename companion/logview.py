@@ -244,10 +244,16 @@ def _stats_ms(values_s) -> dict:
             "max_ms": float(v.max())}
 
 
-def _rate(times) -> float:
-    if len(times) < 2 or times[-1] <= times[0]:
-        return 0.0
-    return (len(times) - 1) / (times[-1] - times[0])
+def _rate(times, log_span_s: float | None = None) -> float:
+    """Messages per second over the stream's own span; a short burst (under 5 messages or 1 s)
+    is averaged over the whole log instead, so two packets 1 ms apart do not read as 1000 Hz."""
+    n = len(times)
+    span = float(times[-1] - times[0]) if n else 0.0
+    if n >= 5 and span >= 1.0:
+        return (n - 1) / span
+    if log_span_s:
+        return n / log_span_s
+    return (n - 1) / span if n >= 2 and span > 0 else 0.0
 
 
 def _round(x, nd=3):
@@ -304,7 +310,7 @@ def _messages(log: Tlog) -> list[dict]:
     rows = []
     for (typ, s, c), t in sorted(_streams(log).items(), key=lambda kv: (kv[0][1], kv[0][2], kv[0][0])):
         rows.append({"type": typ, "sysid": s, "compid": c, "count": int(t.size),
-                     "rate_hz": _round(_rate(t), 2), "first_s": _rel(log, t[0]), "last_s": _rel(log, t[-1])})
+                     "rate_hz": _round(_rate(t, log.duration_s), 2), "first_s": _rel(log, t[0]), "last_s": _rel(log, t[-1])})
     return rows
 
 
@@ -389,7 +395,7 @@ def _obstacle(log: Tlog) -> list[dict]:
         nearest = np.where(obstacle, d, np.iinfo(np.int64).max).min(axis=1)
         k = int(np.argmin(nearest))
         out.append({
-            "sysid": s, "compid": c, "count": count, "rate_hz": _round(_rate(t), 2),
+            "sysid": s, "compid": c, "count": count, "rate_hz": _round(_rate(t, log.duration_s), 2),
             "increment_deg": inc, "angle_offset_deg": offset, "frame": int(last.get("frame", 0)),
             "min_distance_cm": int(last["min_distance"]), "max_distance_cm": int(last["max_distance"]),
             "layouts_seen": len(layouts), "all_unknown_messages": int(all_unknown.sum()),
@@ -417,7 +423,7 @@ def _distance_sensors(log: Tlog) -> list[dict]:
         valid = (cur >= lo) & (cur <= hi) & (quality != 1)
         v = cur[valid]
         rows.append({"sysid": s, "compid": c, "id": sid, "orientation": orient, "count": int(t.size),
-                     "rate_hz": _round(_rate(t), 2), "min_cm": int(v.min()) if v.size else None,
+                     "rate_hz": _round(_rate(t, log.duration_s), 2), "min_cm": int(v.min()) if v.size else None,
                      "median_cm": float(np.median(v)) if v.size else None,
                      "max_cm": int(v.max()) if v.size else None,
                      "invalid_share": _round(1.0 - valid.mean()),
@@ -661,18 +667,33 @@ def _plot_heatmap(plt, log, t, d, maxd, last, path, dpi, s, c):
     max_m = float(last["max_distance"]) / 100.0
     m[free] = max_m * 1.05                      # drawn in the 'over' colour
     m[unknown | (d == 0)] = np.nan              # drawn grey
-    # Bin to at most 1500 columns keeping the nearest reading of each bin (never hide an obstacle).
-    cols = min(len(rel), 1500)
-    edges = np.linspace(rel[0], rel[-1] + 1e-9, cols + 1)
-    which = np.clip(np.searchsorted(edges, rel, side="right") - 1, 0, cols - 1)
+    # Columns of at least one message interval, at most 1500 of them; each keeps the nearest
+    # reading that fell into it (binning never hides an obstacle).
+    span = float(rel[-1] - rel[0])
+    med_dt = float(np.median(np.diff(rel))) if len(rel) > 1 else 1.0
+    bin_s = max(span / 1500.0, med_dt, 1e-3)
+    cols = int(span // bin_s) + 1
+    edges = rel[0] + np.arange(cols + 1) * bin_s
+    which = np.minimum(((rel - rel[0]) // bin_s).astype(int), cols - 1)
     grid = np.full((cols, m.shape[1]), np.nan)
-    for k in range(cols):
-        sel = m[which == k]
-        if sel.size:
-            with np.errstate(all="ignore"):
-                grid[k] = np.where(np.isnan(sel).all(axis=0), np.nan, np.nanmin(np.where(np.isnan(sel), np.inf, sel),
-                                                                                 axis=0))
-    grid[np.isinf(grid)] = np.nan
+    np.fmin.at(grid, which, m)                  # fmin ignores NaN: unknown only if all were unknown
+    has = np.bincount(which, minlength=cols) > 0
+    # A column without a message inherits the previous one, unless the silence it belongs to
+    # lasts longer than a gap (0.5 s): only real silences are drawn as "no message".
+    empty = np.zeros(cols, bool)
+    k = 0
+    while k < cols:
+        if has[k]:
+            k += 1
+            continue
+        j = k
+        while j < cols and not has[j]:
+            j += 1
+        if (j - k + 1) * bin_s > 0.5 or k == 0:
+            empty[k:j] = True
+        else:
+            grid[k:j] = grid[k - 1]
+        k = j
     ang = _angles(last, m.shape[1])
     # Only the observed sectors' band of angles is interesting; others are always unknown.
     seen = ~np.isnan(grid).all(axis=0)
@@ -681,12 +702,13 @@ def _plot_heatmap(plt, log, t, d, maxd, last, path, dpi, s, c):
     cmap = plt.get_cmap("inferno").with_extremes(bad="0.8", over="#bfe3ff")
     fig, ax = plt.subplots(figsize=(8, 3.8))
     inc = _increment_deg(last)
-    im = ax.imshow(grid[:, lo:hi + 1].T, aspect="auto", origin="lower", cmap=cmap, vmin=0, vmax=max_m,
-                   interpolation="nearest",
+    from matplotlib.colors import LogNorm
+    min_m = max(float(last["min_distance"]) / 100.0, 0.05)
+    im = ax.imshow(grid[:, lo:hi + 1].T, aspect="auto", origin="lower", cmap=cmap,
+                   norm=LogNorm(vmin=min_m, vmax=max_m), interpolation="nearest",
                    extent=(edges[0], edges[-1], ang[lo] - inc / 2, ang[hi] + inc / 2))
-    # Time bins without any message (the stream stopped) are hatched, not grey: silence is
-    # not the same as "unknown" on the wire.
-    empty = np.bincount(which, minlength=cols) == 0
+    # Silences (no message for longer than a gap) are hatched, not grey: silence is not
+    # the same as "unknown" on the wire.
     k = 0
     while k < cols:
         if empty[k]:
@@ -698,7 +720,10 @@ def _plot_heatmap(plt, log, t, d, maxd, last, path, dpi, s, c):
         else:
             k += 1
     cb = fig.colorbar(im, ax=ax, extend="max")
-    cb.set_label("nearest obstacle (m)")
+    ticks = [x for x in (0.3, 0.5, 1, 2, 3, 5, 10, 20, 50, 100, 200) if min_m <= x <= max_m]
+    cb.set_ticks(ticks, labels=[f"{x:g}" for x in ticks])
+    cb.minorticks_off()
+    cb.set_label("nearest obstacle (m, log scale)")
     from matplotlib.patches import Patch
     ax.legend(handles=[Patch(color="0.8", label="unknown"), Patch(color="#bfe3ff", label="free"),
                        Patch(facecolor="white", hatch="//", edgecolor="0.5", label="no message")],
@@ -778,16 +803,16 @@ def _plot_rates(plt, log, path, dpi):
     edges = np.arange(0.0, span + bin_s, bin_s)
     if len(edges) < 2:
         edges = np.array([0.0, bin_s])
-    by_type: dict[str, list[float]] = defaultdict(list)
-    for t, typ in zip(rel.tolist(), log.types):
-        by_type[typ].append(t)
+    by_stream: dict[str, list[float]] = defaultdict(list)
+    for t, typ, sy, co in zip(rel.tolist(), log.types, log.sysid.tolist(), log.compid.tolist()):
+        by_stream[f"{typ} {sy}/{co}"].append(t)
     fig, ax = plt.subplots(figsize=(8, 3.4))
-    for typ, ts in sorted(by_type.items(), key=lambda kv: -len(kv[1]))[:8]:
+    for name, ts in sorted(by_stream.items(), key=lambda kv: -len(kv[1]))[:8]:
         h, _ = np.histogram(ts, bins=edges)
-        ax.step(edges[:-1], h / bin_s, where="post", lw=1, label=typ)
+        ax.step(edges, np.append(h, h[-1]) / bin_s, where="post", lw=1, label=name)
     ax.set_xlabel("time (s from log start)")
     ax.set_ylabel(f"messages per second ({bin_s:g} s bins)")
-    ax.set_title("Message rates (all components)")
+    ax.set_title("Message rates per type and component (the 8 busiest)")
     ax.legend(fontsize=7, ncol=2, loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()

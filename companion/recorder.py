@@ -156,6 +156,29 @@ def _git_commit(root: Path) -> str | None:
     return None
 
 
+def model_identity(cfg: Config) -> dict:
+    """Which enhancer and weights this configuration runs, read from the model manifest.
+
+    Reads ``manifest.json`` directly (no torch import at start-up); the same resolution as
+    ``companion.enhance.make_enhancer``: 'default' is the manifest's "default" entry.
+    """
+    e = cfg.enhancer
+    folder = Path(e.weights_dir) if e.weights_dir else Path(__file__).resolve().parent.parent / "models"
+    out: dict[str, Any] = {"name": e.name, "resolved": e.name, "file": None, "sha256": None}
+    try:
+        manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        out["error"] = f"no readable manifest in '{folder}': {exc}"
+        return out
+    if e.name == "default":
+        out["resolved"] = manifest.get("default", "none")
+    entry = (manifest.get("models") or {}).get(out["resolved"])
+    if isinstance(entry, dict):
+        out["file"] = str(folder / entry.get("file", ""))
+        out["sha256"] = entry.get("sha256")
+    return out
+
+
 def frame_meta(frame: DepthFrame) -> dict:
     """Everything in a DepthFrame except its arrays (those go to frames/)."""
     return {"t_s": frame.t_s, "seq": frame.seq, "source": frame.source,
@@ -342,6 +365,7 @@ class RunRecorder:
             "started_utc": _dt.datetime.fromtimestamp(self.started_unix_s, _dt.timezone.utc).isoformat(),
             "started_unix_s": self.started_unix_s, "started_clock_s": self.started_clock_s,
             "host": socket.gethostname(), "version": _software_version(), "config": to_dict(cfg),
+            "model": model_identity(cfg),
             "replay_frames": self._store_frames, "disk_budget_bytes": self._store.budget,
         }
         self._write_run_json()

@@ -1,0 +1,201 @@
+"""``companion replay``: a recorded run re-run through the real pipeline gives the same messages;
+differences are reported field by field; reference files, ignored fields, tolerances, --bless."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.cli import main
+from companion.config import Config, replace
+from companion.errors import ConfigError, LogError
+from companion.frame import Attitude, DepthFrame, RangeSample
+from companion.recorder import RunRecorder, read_jsonl
+from companion.replay import REFERENCE_NAME, check, compare_messages, make_pipeline, parse_tolerance, replay_run
+from sitl.simple_world import ZED_640x360, SimpleWorld
+
+INTR = ZED_640x360.scaled(160, 90)
+FIXTURE = Path(__file__).parent / "data" / "run-short"
+
+
+def _cfg(**log) -> Config:
+    return replace(Config(), enhancer={"name": "none"}, camera={"source": "sim"},
+                   rangefinder={"source": "sim"}, log={"disk_budget_mb": 20.0, **log})
+
+
+def record_run(base: Path, cfg: Config, n_frames: int = 30, stale_after: int | None = None,
+               frame_queue: int = 64) -> Path:
+    """Drive the real pipeline the way the daemon does, recording every call and message.
+
+    ``stale_after``: frames stop after this many, ticks go on, so the watchdog's one
+    all-unknown message is part of the run.
+    """
+    world = SimpleWorld(INTR, seed=3)
+    pipe = make_pipeline(cfg)
+    with RunRecorder.create(base, cfg, ["companion", "test"], mode="test", frame_queue=frame_queue) as rec:
+        latest = None
+        for i in range(n_frames):
+            t = 0.5 + i / 30.0
+            for j in range(2):  # the laser runs faster than the camera
+                ts = t + j / 60.0 - 0.02
+                sample = RangeSample(ts, world.range_cm(ts, 2 * i + j), 5, 4000, source="sim")
+                now = ts + 0.001
+                boot_ms = int(ts * 1000) + 1
+                rec.input_range(sample, now, boot_ms)
+                kw = pipe.on_range(sample, now, boot_ms)
+                if kw is not None:
+                    rec.output("DISTANCE_SENSOR", now, kw)
+                latest = sample
+            if stale_after is None or i < stale_after:
+                frame = DepthFrame(t, world.camera_depth_m(t, i), INTR, source="sim", seq=i)
+                att = Attitude(t, 0.02 * np.sin(i / 5), 0.05 * np.cos(i / 7))
+                now = t + 0.015
+                rec.input_frame(frame, att, latest, now, "ardupilot")
+                res = pipe.on_frame(frame, att, latest, now)
+                if res.obstacle is not None:
+                    rec.output("OBSTACLE_DISTANCE", now, res.obstacle)
+            tick = t + 0.02
+            rec.input_tick(tick)
+            kw = pipe.on_tick(tick)
+            if kw is not None:
+                rec.output("OBSTACLE_DISTANCE", tick, kw)
+    return rec.path
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    return record_run(tmp_path_factory.mktemp("runs"), _cfg(), n_frames=30, stale_after=24)
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / run.name
+    shutil.copytree(run, dst)
+    return dst
+
+
+def test_replay_reproduces_the_recorded_messages_exactly(recorded):
+    result = replay_run(recorded)
+    assert result.warnings == [] and result.holes == [] and result.start_frame == 0
+    assert result.frames_replayed == 24
+    sent = [r for r in read_jsonl(recorded / "pipeline.jsonl")[0] if r["k"] == "out"]
+    n_obst = sum(1 for r in sent if r["msg"] == "OBSTACLE_DISTANCE")
+    assert len(result.outputs["OBSTACLE_DISTANCE"]) == n_obst > 20
+    assert len(result.outputs["DISTANCE_SENSOR"]) == 60
+    # The watchdog's all-unknown message is reproduced too.
+    assert result.outputs["OBSTACLE_DISTANCE"][-1]["distances"] == [65535] * 72
+    assert result.outputs == result.recorded
+    against, reports = check(result, set(), {})
+    assert against.startswith("the messages recorded") and all(r.ok for r in reports)
+
+
+def test_cli_replay_records_its_own_run_and_exits_zero(recorded, tmp_path, capsys):
+    assert main(["replay", str(recorded), "--log-dir", str(tmp_path / "replays")]) == 0
+    out = capsys.readouterr().out
+    assert "OBSTACLE_DISTANCE" in out and "identical" in out and "DIFFERENT" not in out
+    (replay_dir,) = (tmp_path / "replays").iterdir()
+    assert replay_dir.name.endswith("-replay")
+    # The replay's own folder can be inspected: its .tlog holds the replayed messages.
+    assert main(["inspect", str(replay_dir), "--json", str(tmp_path / "s.json")]) == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    counts = {m["type"]: m["count"] for m in s["messages"]}
+    assert counts == {"OBSTACLE_DISTANCE": len(replay_run(recorded).outputs["OBSTACLE_DISTANCE"]),
+                      "DISTANCE_SENSOR": 60}
+
+
+def test_a_changed_configuration_is_reported_field_by_field(recorded, tmp_path, capsys):
+    run = _copy(recorded, tmp_path)
+    info = json.loads((run / "run.json").read_text())
+    info["config"]["obstacle"]["max_distance_cm"] = 1500
+    (run / "run.json").write_text(json.dumps(info))
+    assert main(["replay", str(run), "--no-log"]) == 1
+    out = capsys.readouterr().out
+    assert "OBSTACLE_DISTANCE" in out and "DIFFERENT" in out
+    assert "first at #0" in out and "max_distance" in out
+    assert "expected 2000, replayed 1500" in out
+
+
+def test_bless_then_regress_with_ignored_fields_and_tolerance(recorded, tmp_path, capsys):
+    run = _copy(recorded, tmp_path)
+    assert main(["replay", str(run), "--no-log", "--bless", "--ignore", "time_usec"]) == 0
+    ref = json.loads((run / REFERENCE_NAME).read_text())
+    assert ref["ignore"] == ["time_usec"] and ref["start_frame"] == 0
+    assert len(ref["outputs"]["DISTANCE_SENSOR"]) == 60
+    capsys.readouterr()
+
+    # Damage the reference: one sector 3 cm off, every time_usec shifted (an ignored field).
+    k = next(i for i, m in enumerate(ref["outputs"]["OBSTACLE_DISTANCE"])
+             if any(d < 2000 for d in m["distances"]))
+    j = next(j for j, d in enumerate(ref["outputs"]["OBSTACLE_DISTANCE"][k]["distances"]) if d < 2000)
+    ref["outputs"]["OBSTACLE_DISTANCE"][k]["distances"][j] += 3
+    for m in ref["outputs"]["OBSTACLE_DISTANCE"]:
+        m["time_usec"] += 7
+    (run / REFERENCE_NAME).write_text(json.dumps(ref))
+
+    assert main(["replay", str(run), "--no-log"]) == 1
+    out = capsys.readouterr().out
+    assert f"first at #{k}" in out and f"#{k} distances[{j}]" in out and "time_usec" not in out
+    assert "against   reference.json" in out
+    assert main(["replay", str(run), "--no-log", "--tolerance", "distances=2"]) == 1
+    assert main(["replay", str(run), "--no-log", "--tolerance", "distances=3"]) == 0
+    capsys.readouterr()
+    # Re-blessing is the explicit way back to a clean reference.
+    assert main(["replay", str(run), "--no-log", "--bless"]) == 0
+    assert main(["replay", str(run), "--no-log"]) == 0
+
+
+def test_a_rotated_run_replays_from_the_oldest_kept_frame(tmp_path):
+    # 1 MB budget, ~60 KB per frame: the first chunks are rotated out.
+    run = record_run(tmp_path, _cfg(disk_budget_mb=1.0), n_frames=60)
+    info = json.loads((run / "run.json").read_text())
+    assert info["stats"]["chunks_removed"] >= 1
+    result = replay_run(run)
+    assert result.start_frame > 0 and result.frames_skipped == result.start_frame
+    assert any("rotated out" in w and "oldest kept frame" in w for w in result.warnings)
+    assert result.frames_replayed == 60 - result.start_frame
+    # DISTANCE_SENSOR does not depend on frames: still all reproduced.
+    assert result.outputs["DISTANCE_SENSOR"] == result.recorded["DISTANCE_SENSOR"]
+    assert len(result.outputs["OBSTACLE_DISTANCE"]) == len(result.recorded["OBSTACLE_DISTANCE"])
+
+
+def test_compare_reports_counts_and_first_difference():
+    a = [{"x": 1, "d": [1, 2, 3]}, {"x": 2, "d": [1, 2, 3]}, {"x": 3, "d": [1, 2, 3]}]
+    b = [{"x": 1, "d": [1, 2, 3]}, {"x": 2, "d": [1, 9, 3]}]
+    rep = compare_messages("K", a, b, set(), {})
+    assert not rep.ok and (rep.expected_count, rep.actual_count, rep.compared) == (3, 2, 2)
+    assert rep.first_differing == 1 and rep.fields == {"d": 1}
+    assert (rep.differences[0].field, rep.differences[0].expected, rep.differences[0].actual) == ("d[1]", 2, 9)
+    assert compare_messages("K", a[:2], b, set(), {"d": 7}).ok
+    assert compare_messages("K", a[:2], b, {"d"}, {}).ok
+
+
+def test_bad_inputs_are_clear_errors(tmp_path):
+    with pytest.raises(LogError, match="not a run folder"):
+        replay_run(tmp_path)
+    (tmp_path / "run.json").write_text(json.dumps({"config": {"obstacle": {"nope": 1}}}))
+    with pytest.raises(LogError, match="recorded configuration"):
+        replay_run(tmp_path)
+    (tmp_path / "run.json").write_text(json.dumps({"config": {}}))
+    with pytest.raises(LogError, match="no pipeline calls"):
+        replay_run(tmp_path)
+    with pytest.raises(ConfigError, match="--tolerance"):
+        parse_tolerance(["distances=lots"])
+    assert parse_tolerance(["2", "time_usec=10"]) == {"*": 2.0, "time_usec": 10.0}
+
+
+@pytest.mark.skipif(not FIXTURE.exists(), reason="fixture run not generated yet")
+def test_checked_in_run_still_gives_its_blessed_messages():
+    """The regression test: a short recorded run and its blessed reference (tests/data/run-short).
+
+    A deliberate change of the pipeline's output is re-blessed with
+    ``companion replay tests/data/run-short --no-log --bless``.
+    """
+    result = replay_run(FIXTURE)
+    against, reports = check(result, set(), {})
+    assert against.startswith(REFERENCE_NAME)
+    bad = [r for r in reports if not r.ok]
+    assert not bad, "\n".join(f"{r.kind}: {r.differing_messages} differ, first #{r.first_differing}: "
+                              f"{r.differences[:3]}" for r in bad)
