@@ -58,6 +58,13 @@ class CameraConfig:
     confidence_threshold: int = setting(50, "ZED SDK confidence threshold (lower keeps fewer pixels)",
                                         lo=1, hi=100)
     calibration_file: str = setting("", "uvc: factory calibration SN<serial>.conf")
+    texture_confidence_threshold: int = setting(100, "ZED SDK texture confidence threshold (100 keeps all)",
+                                                lo=1, hi=100)
+    stereo_matcher: str = setting("sgbm", "uvc: OpenCV matcher (sgbm = semi-global, bm = block matching, "
+                                          "faster and sparser)", choices=("sgbm", "bm"))
+    num_disparities: int = setting(64, "uvc: disparity search range in pixels at the output size "
+                                       "(multiple of 16; nearest depth = fx * baseline / this)", lo=16, hi=256)
+    block_size: int = setting(5, "uvc: matching window in pixels (odd)", lo=3, hi=21)
     min_depth_m: float = setting(0.3, "nearest depth the camera can measure", lo=0.05, hi=5.0)
     max_depth_m: float = setting(20.0, "farthest depth the camera reports", lo=1.0, hi=40.0)
     mount_yaw_deg: float = setting(0.0, "camera yaw on the body, positive to the right", lo=-180.0, hi=180.0)
