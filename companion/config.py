@@ -65,6 +65,8 @@ class CameraConfig:
     num_disparities: int = setting(64, "uvc: disparity search range in pixels at the output size "
                                        "(multiple of 16; nearest depth = fx * baseline / this)", lo=16, hi=256)
     block_size: int = setting(5, "uvc: matching window in pixels (odd)", lo=3, hi=21)
+    match_scale: int = setting(1, "uvc: match at 1/N of the output size and upsample (2 is about 4x faster, "
+                                  "coarser)", choices=(1, 2))
     min_depth_m: float = setting(0.3, "nearest depth the camera can measure", lo=0.05, hi=5.0)
     max_depth_m: float = setting(20.0, "farthest depth the camera reports", lo=1.0, hi=40.0)
     mount_yaw_deg: float = setting(0.0, "camera yaw on the body, positive to the right", lo=-180.0, hi=180.0)
