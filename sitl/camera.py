@@ -55,9 +55,11 @@ class SimDepthFrame(DepthFrame):
 
 
 def default_stereo(intr: Intrinsics) -> StereoParams:
-    """SGBM settings scaled with the image: 64 disparities at 640 px wide, 128 at 1280."""
+    """SGBM settings scaled with the image: 64 disparities at 640 px wide, 128 at 1280; the speckle
+    window (smallest kept blob) is 300 px at 640x360, scaled with the image area."""
     nd = max(16, int(round(64 * intr.width / 640 / 16)) * 16)
-    return StereoParams(num_disparities=nd, block_size=5 if intr.width <= 800 else 7)
+    speckle = max(50, int(round(300 * intr.width * intr.height / (640 * 360))))
+    return StereoParams(num_disparities=nd, block_size=5 if intr.width <= 800 else 7, speckle_window_size=speckle)
 
 
 class StereoCamera:

@@ -58,17 +58,37 @@ def world_rays(intr: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 3)
 
 
-def _hit_plane(p: Plane, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    denom = _dot(d, p.normal)
+class CameraRays:
+    """A pinhole camera's world rays, (u, v) separable: ``dirs . w = u_j * (R^T w)_x + v_i * (R^T w)_y +
+    (R^T w)_z``, so every dot product with a fixed vector costs one broadcast add instead of N x 3."""
+
+    def __init__(self, intr: Intrinsics, world_from_cam: np.ndarray) -> None:
+        self.u, self.v = _pixel_axes(intr)
+        self.r = np.asarray(world_from_cam, np.float64)
+        self.dirs = world_rays(intr, world_from_cam)
+
+    def dot(self, w: np.ndarray) -> np.ndarray:
+        c = self.r.T @ np.asarray(w, np.float64)
+        out = self.u[None, :] * np.float32(c[0]) + (self.v[:, None] * np.float32(c[1]) + np.float32(c[2]))
+        return out.reshape(-1)
+
+    def norm2(self) -> np.ndarray:
+        return (self.u[None, :] ** 2 + (self.v[:, None] ** 2 + np.float32(1.0))).reshape(-1)
+
+
+def _hit_plane(p: Plane, o: np.ndarray, d: np.ndarray, dot=None) -> np.ndarray:
+    dot = dot or (lambda w: _dot(d, w))
+    denom = dot(p.normal)
     num = np.float32((p.point - o) @ p.normal)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = num / denom
     ok = t > EPS_M
     if p.extent is not None:
         rel = o - p.point
-        for axis, half in zip((p.axis_u, p.axis_v), p.extent):
-            coord = np.float32(rel @ axis) + t * _dot(d, axis)
-            ok &= np.abs(coord) <= half
+        with np.errstate(invalid="ignore"):                 # inf * 0 for rays parallel to an axis
+            for axis, half in zip((p.axis_u, p.axis_v), p.extent):
+                coord = np.float32(rel @ axis) + t * dot(axis)
+                ok &= np.abs(coord) <= half
     return np.where(ok, t, np.inf).astype(np.float32)
 
 
@@ -131,10 +151,14 @@ def bounding_sphere(prim) -> tuple[np.ndarray, float] | None:
     return centre, float(np.hypot(prim.radius, half_h))
 
 
-def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First hit of each ray: (t float32 (N,), primitive index int16 (N,), -1 for no hit, t = +inf)."""
+def cast(scene: Scene, origin: np.ndarray, dirs: "np.ndarray | CameraRays") -> tuple[np.ndarray, np.ndarray]:
+    """First hit of each ray: (t float32 (N,), primitive index int16 (N,), -1 for no hit, t = +inf).
+
+    ``dirs``: (N, 3) directions, or a :class:`CameraRays` (same rays, faster dot products)."""
     o = np.asarray(origin, np.float64).reshape(3)
-    d = np.asarray(dirs, np.float32).reshape(-1, 3)
+    fast = dirs if isinstance(dirs, CameraRays) else None
+    d = fast.dirs if fast is not None else np.asarray(dirs, np.float32).reshape(-1, 3)
+    dot = fast.dot if fast is not None else (lambda w: _dot(d, w))
     t_best = np.full(d.shape[0], np.inf, np.float32)
     ids = np.full(d.shape[0], -1, np.int16)
     d2 = None
@@ -147,14 +171,14 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
             dist2 = float(rel @ rel)
             if dist2 > sphere[1] ** 2:                      # origin outside the sphere
                 if d2 is None:
-                    d2 = np.einsum("ij,ij->i", d, d)
-                proj = _dot(d, rel)
+                    d2 = fast.norm2() if fast is not None else np.einsum("ij,ij->i", d, d)
+                proj = dot(rel)
                 near = (proj > 0) & (dist2 - proj * proj / d2 <= np.float32(sphere[1] ** 2 * 1.0001))
                 idx = np.flatnonzero(near)
                 if idx.size == 0:
                     continue
         if idx is None:
-            t = intersect(prim, o, d)
+            t = _hit_plane(prim, o, d, dot) if isinstance(prim, Plane) else intersect(prim, o, d)
             closer = t < t_best
             t_best[closer] = t[closer]
             ids[closer] = k
@@ -220,8 +244,8 @@ def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids
 def render(scene: Scene, intr: Intrinsics, world_from_cam: np.ndarray, cam_pos: np.ndarray
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact depth Z (float32 HxW, +inf = nothing hit), albedo (float32 HxW), surface ids (int16 HxW)."""
-    dirs = world_rays(intr, world_from_cam)
-    t, ids = cast(scene, cam_pos, dirs)
-    albedo = shade(scene, cam_pos, dirs, t, ids, 1.0 / intr.fx)
+    rays = CameraRays(intr, world_from_cam)
+    t, ids = cast(scene, cam_pos, rays)
+    albedo = shade(scene, cam_pos, rays.dirs, t, ids, 1.0 / intr.fx)
     shape = (intr.height, intr.width)
     return t.reshape(shape), albedo.reshape(shape), ids.reshape(shape)

@@ -253,6 +253,7 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
            "seed": seed, "min_clearance_m": round(float(min_clear), 3), "collided": collided,
            "stopped": stopped, "final_clearance_m": round(float(clear), 3),
            "final_speed_mps": round(speed, 3), "violations": violations,
+           "distance_travelled_m": round(math.hypot(state.pos_ned[0] - x0, state.pos_ned[1] - y0), 3),
            "violation_count": len(link.violations), "sim_time_s": round(state.t_s - T0_S, 3),
            "frames": frames, "mean_valid_depth_fraction": round(float(np.mean(valid_frac)), 4) if valid_frac else 0.0,
            "messages_sent": dict(link.sent), "wall_time_s": round(wall_s, 2), "resolution": resolution,

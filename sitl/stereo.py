@@ -24,19 +24,27 @@ from companion.errors import DataError
 
 @dataclass(frozen=True)
 class StereoParams:
-    """SGBM settings. Defaults are fast at 640x360 (about 10 ms per pair on one desktop core)."""
+    """SGBM settings. Defaults are for 640x360 (about 30 ms per pair on this project's CPU).
+
+    The strict uniqueness, large speckle window and texture test are what keeps SGBM from inventing
+    near obstacles out of noise in the dark (measured in docs/simulation.md); the ZED SDK's
+    confidence thresholds play the same role."""
 
     num_disparities: int = 64       # multiple of 16
     min_disparity: int = 0
     block_size: int = 5             # odd
     p1_per_px: int = 8              # P1 = p1_per_px * channels * block_size^2
     p2_per_px: int = 32             # P2 = p2_per_px * channels * block_size^2
-    uniqueness_ratio: int = 10      # percent
-    speckle_window_size: int = 100  # px; 0 disables the speckle filter
+    uniqueness_ratio: int = 15      # percent
+    speckle_window_size: int = 300  # px; 0 disables the speckle filter (blobs smaller are removed)
     speckle_range: int = 2          # disparity units
     disp12_max_diff: int = 1        # left-right check, px; -1 disables
     pre_filter_cap: int = 63
     mode: str = "sgbm_3way"         # sgbm | hh | sgbm_3way | hh4
+    texture_window: int = 9         # px, odd: window of the texture-confidence test
+    texture_excess: float = 1.0     # keep a match only where the left image's local variance exceeds the
+                                    # image noise variance by this fraction (0 disables); like the ZED's
+                                    # texture confidence, it removes matches made on noise (night sky, dark walls)
     min_depth_m: float = 0.3
     max_depth_m: float = 20.0
 
@@ -83,7 +91,29 @@ def match_disparity(left_u8: np.ndarray, right_u8: np.ndarray, params: StereoPar
     raw = _matcher(p).compute(left, right)          # int16, disparity * 16
     disp = raw.astype(np.float32) * np.float32(1.0 / 16.0)
     disp[raw < p.min_disparity * 16] = np.nan        # SGBM marks failures with (minDisparity - 1) * 16
+    if p.texture_excess > 0:
+        disp[~textured(left, p.texture_window, p.texture_excess)] = np.nan
     return disp
+
+
+def noise_sigma(img_u8: np.ndarray) -> float:
+    """Robust estimate of the image's white-noise sigma (DN) from the median |Laplacian-like| response.
+
+    The 3x3 kernel [1 -2 1; -2 4 -2; 1 -2 1] cancels smooth image content; for white noise its
+    response has sigma = 6 * sigma_n. The median (not the mean) keeps textured edges from dominating.
+    """
+    k = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    resp = cv2.filter2D(img_u8.astype(np.float32), -1, k)[1:-1, 1:-1]
+    return float(np.median(np.abs(resp))) * 1.4826 / 6.0
+
+
+def textured(img_u8: np.ndarray, window: int = 9, excess: float = 1.0) -> np.ndarray:
+    """bool HxW: local variance (window x window) above (1 + excess) x the noise variance."""
+    f = img_u8.astype(np.float32)
+    mean = cv2.boxFilter(f, -1, (window, window))
+    var = cv2.boxFilter(f * f, -1, (window, window)) - mean * mean
+    sn = max(noise_sigma(img_u8), 0.3)                # quantisation floor: 8-bit steps
+    return var > (1.0 + excess) * sn * sn
 
 
 def disparity_to_depth(disp_px: np.ndarray, fx: float, baseline_m: float, params: StereoParams | None = None,
@@ -110,4 +140,4 @@ def match_depth(left_u8: np.ndarray, right_u8: np.ndarray, fx: float, baseline_m
     return disparity_to_depth(match_disparity(left_u8, right_u8, params), fx, baseline_m, params, doffs_px)
 
 
-__all__ = ["StereoParams", "match_disparity", "disparity_to_depth", "match_depth"]
+__all__ = ["StereoParams", "match_disparity", "disparity_to_depth", "match_depth", "noise_sigma", "textured"]

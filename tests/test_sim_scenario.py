@@ -1,0 +1,44 @@
+"""Closed loop in simulated time: low-light stereo -> companion core -> MAVLink bytes -> autopilot model.
+
+Small images (320x180) and short flights keep this fast; the physics and the protocol are the same
+as at 640x360.
+"""
+
+import pytest
+
+from companion.errors import ConfigError
+from sitl.scenarios import SCENARIO_NAMES, run_scenario
+
+FAST = {"resolution": "320x180", "start_distance_m": 6.0, "duration_s": 5.0}
+
+
+def test_approach_wall_stops_before_the_wall_ardupilot():
+    out = run_scenario("approach-wall", light_lux=30.0, enhancer="none", autopilot="ardupilot", seed=0, **FAST)
+    for key in ("scenario", "light_lux", "enhancer", "min_clearance_m", "collided", "violations"):
+        assert key in out
+    assert not out["collided"]
+    assert out["violations"] == []
+    # Flying at 2 m/s from 6 m, it would hit the wall after 3 s; it must stop short of it, and not
+    # absurdly early (the margin is 2 m, measured to the camera's view of the wall).
+    assert 1.5 < out["min_clearance_m"] < 4.5
+    assert out["final_speed_mps"] < 0.5
+    assert out["messages_sent"]["OBSTACLE_DISTANCE"] >= 60 and out["messages_sent"]["HEARTBEAT"] >= 5
+
+
+def test_blind_camera_outcome_depends_on_the_autopilot():
+    # In total darkness SGBM finds nothing: every sector is 'unknown'. ArduPilot does not avoid
+    # without obstacles and flies into the wall; PX4 (CP_GO_NO_DATA = 0) refuses to move.
+    ap = run_scenario("approach-wall", light_lux=0.0, autopilot="ardupilot", seed=1, **FAST)
+    assert ap["collided"] and ap["mean_valid_depth_fraction"] < 0.01
+    px4 = run_scenario("approach-wall", light_lux=0.0, autopilot="px4", seed=1,
+                       **{**FAST, "duration_s": 2.0})
+    assert not px4["collided"] and px4["distance_travelled_m"] < 0.05
+    assert px4["violations"] == []
+
+
+def test_unknown_scenario_and_bad_light_are_refused():
+    assert set(SCENARIO_NAMES) == {"approach-wall", "corridor", "screen", "dropout"}
+    with pytest.raises(ConfigError, match="scenario"):
+        run_scenario("loop-the-loop")
+    with pytest.raises(ConfigError, match="light"):
+        run_scenario("approach-wall", light_lux=-1.0)
