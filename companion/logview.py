@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import struct
 import sys
 from collections import Counter, defaultdict
@@ -315,19 +316,23 @@ def _messages(log: Tlog) -> list[dict]:
 
 
 def _gaps(log: Tlog, gap_s: float) -> list[dict]:
-    """Silences longer than gap_s in streams that normally run at 4 Hz or more (also to log end)."""
+    """Silences in streams of 2 Hz or more (also until the end of the log).
+
+    A silence counts when it is longer than ``gap_s`` and than twice the stream's usual
+    longest interval (its 90th percentile): a stream that comes in bursts, like ArduPilot's
+    proximity echo, is not reported between its bursts.
+    """
     gaps = []
     end = log.t_unix_s[-1]
     for (typ, s, c), t in _streams(log).items():
-        if t.size < 5:
-            continue
+        if t.size < 5 or _rate(t) < 2.0:
+            continue  # slow streams (HEARTBEAT, SYS_STATUS...): see heartbeat losses
         dt = np.diff(t)
-        if np.median(dt) > 0.25:
-            continue  # a slow stream (HEARTBEAT, SYS_STATUS...): half-second silences are normal
-        for k in np.nonzero(dt > gap_s)[0]:
+        limit = max(gap_s, 2.0 * float(np.percentile(dt, 90)))
+        for k in np.nonzero(dt > limit)[0]:
             gaps.append({"type": typ, "sysid": s, "compid": c, "start_s": _rel(log, t[k]),
                          "length_s": _round(dt[k]), "to_end": False})
-        if end - t[-1] > gap_s:
+        if end - t[-1] > limit:
             gaps.append({"type": typ, "sysid": s, "compid": c, "start_s": _rel(log, t[-1]),
                          "length_s": _round(end - t[-1]), "to_end": True})
     return sorted(gaps, key=lambda g: (g["start_s"], g["type"]))
@@ -565,7 +570,7 @@ def format_summary(s: dict, gap_s: float = 0.5, heartbeat_timeout_s: float = 2.0
         L += _table(["type", "sysid", "compid", "count", "rate_hz", "first_s", "last_s"],
                     [[m["type"], m["sysid"], m["compid"], m["count"], m["rate_hz"], m["first_s"], m["last_s"]]
                      for m in s["messages"]])
-    L += ["", f"Gaps longer than {gap_s:g} s (streams of 4 Hz or more)"]
+    L += ["", f"Gaps longer than {gap_s:g} s (streams of 2 Hz or more)"]
     L += (_table(["type", "sysid", "compid", "start_s", "length_s", "note"],
                  [[g["type"], g["sysid"], g["compid"], g["start_s"], g["length_s"],
                    "until end of log" if g["to_end"] else ""] for g in s["gaps"]])
@@ -614,7 +619,9 @@ def format_summary(s: dict, gap_s: float = 0.5, heartbeat_timeout_s: float = 2.0
         rows = []
         for h in s["health"]:
             what = (f"{h['sysid']}/{h['compid']} {h['from'] or '-'} -> {h['to']}" if h["source"] == "heartbeat"
-                    else ", ".join(f"{k}={v}" for k, v in h.items() if k not in ("t_s", "source")))
+                    else ", ".join(f"{k}={v}" + (f" ({MAV_STATE[v]})" if k == "system_status" and v in MAV_STATE
+                                                  else "")
+                                   for k, v in h.items() if k not in ("t_s", "source")))
             rows.append([h["t_s"], h["source"], what])
         L += _table(["t_s", "source", "change"], rows)
     else:
@@ -750,19 +757,25 @@ def _plot_polar(plt, log, t, d, maxd, last, path, dpi, at_s, s, c):
     max_m = float(maxd[k]) / 100.0
     ang = np.radians(_angles(last, len(row)))
     width = np.radians(abs(_increment_deg(last)) or 5.0)
+    unk = row == UINT16_MAX
+    free = (~unk) & (row > maxd[k])
+    obs = ~(unk | free) & (row != 0)
+    # Radius: enough to show this moment's obstacles well; free space is drawn to the edge.
+    r_max = min(max_m, max(2.0, 1.3 * float(row[obs].max()) / 100.0)) if obs.any() else max_m
     fig = plt.figure(figsize=(5, 5))
     ax = fig.add_subplot(projection="polar")
     ax.set_theta_zero_location("N")
     ax.set_theta_direction(-1)                  # clockwise: + angles to the right, as MAVLink
-    unk = row == UINT16_MAX
-    free = (~unk) & (row > maxd[k])
-    obs = ~(unk | free) & (row != 0)
-    ax.bar(ang[unk], np.full(unk.sum(), max_m), width=width, color="0.85", edgecolor="none", label="unknown")
-    ax.bar(ang[free], np.full(free.sum(), max_m), width=width, color="#bfe3ff", edgecolor="none", label="free")
-    ax.bar(ang[obs], row[obs] / 100.0, width=width, color="#d62728", edgecolor="none", label="obstacle")
-    ax.set_ylim(0, max_m)
-    ax.set_title(f"OBSTACLE_DISTANCE {s}/{c} at {rel[k]:.2f} s", pad=14)
-    ax.legend(loc="lower left", bbox_to_anchor=(-0.12, -0.12), fontsize=8, frameon=False)
+    from matplotlib.patches import Patch
+    ax.bar(0, r_max, width=2 * np.pi, color="0.88", edgecolor="none")   # not covered / unknown
+    ax.bar(ang[free], np.full(free.sum(), r_max), width=width, color="#bfe3ff", edgecolor="none")
+    ax.bar(ang[obs], row[obs] / 100.0, width=width, color="#d62728", edgecolor="none")
+    ax.set_ylim(0, r_max)
+    ax.set_thetagrids(range(0, 360, 45), ["0 fwd", "45", "90 right", "135", "180", "-135", "-90 left", "-45"])
+    ax.set_title(f"OBSTACLE_DISTANCE {s}/{c} at {rel[k]:.2f} s (radius {r_max:.1f} m)", pad=14)
+    ax.legend(handles=[Patch(color="#d62728", label="obstacle"), Patch(color="#bfe3ff", label=f"free (< {max_m:g} m)"),
+                       Patch(color="0.88", label="unknown / not covered")],
+              loc="lower left", bbox_to_anchor=(-0.12, -0.14), fontsize=8, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
@@ -854,6 +867,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    try:
+        return _run(args)
+    except BrokenPipeError:  # `companion inspect ... | head`: the reader left, not an error
+        sys.stdout = open(os.devnull, "w")
+        return 0
+
+
+def _run(args) -> int:
     log, run_dir = load(args.path, args.strict)
     summary = summarize(log, run_dir, args.gap, args.heartbeat_timeout)
     if args.json == "-":

@@ -180,7 +180,7 @@ def model_identity(cfg: Config) -> dict:
 
 
 def frame_meta(frame: DepthFrame) -> dict:
-    """Everything in a DepthFrame except its arrays (those go to frames/)."""
+    """Everything in a DepthFrame except its arrays (those go to frames/): JSON-able."""
     return {"t_s": frame.t_s, "seq": frame.seq, "source": frame.source,
             "intrinsics": dataclasses.asdict(frame.intrinsics), "mount": dataclasses.asdict(frame.mount),
             "arrays": [name for name in ARRAY_FIELDS if getattr(frame, name) is not None]}
@@ -342,6 +342,7 @@ class RunRecorder:
             "events": 0, "write_errors": 0}
         self._lock = threading.Lock()
         self._last_error: str | None = None
+        self._last_camera = None
         self._frame_n = 0
         self._closed = False
         self._records: queue.Queue = queue.Queue(RECORD_QUEUE_SIZE)
@@ -435,7 +436,13 @@ class RunRecorder:
                     stored = True
                 except queue.Full:
                     self.stats["frames_dropped"] += 1
-            rec = {"k": "frame", "n": n, "now_s": now_s, "stored": stored, **frame_meta(frame),
+            meta = frame_meta(frame)
+            # Intrinsics and mount are written when they change (first frame included), not per frame.
+            cam = (frame.intrinsics, frame.mount)
+            if cam == self._last_camera:
+                del meta["intrinsics"], meta["mount"]
+            self._last_camera = cam
+            rec = {"k": "frame", "n": n, "now_s": now_s, "stored": stored, **meta,
                    "attitude": attitude, "range": range_sample, "autopilot": autopilot}
             self._put(("pipe", rec))
 
@@ -616,10 +623,18 @@ def is_run_dir(path: str | Path) -> bool:
     return p.is_dir() and (p / RUN_NAME).exists()
 
 
-def rebuild_frame(rec: dict, arrays: dict[str, np.ndarray]) -> DepthFrame:
-    """The DepthFrame of a ``pipeline.jsonl`` frame record with its stored arrays."""
-    return DepthFrame(t_s=rec["t_s"], depth_m=arrays["depth_m"], intrinsics=Intrinsics(**rec["intrinsics"]),
-                      mount=Mount(**rec["mount"]), source=rec.get("source", ""), seq=rec.get("seq", 0),
+def rebuild_frame(rec: dict, arrays: dict[str, np.ndarray], camera: dict | None = None) -> DepthFrame:
+    """The DepthFrame of a ``pipeline.jsonl`` frame record with its stored arrays.
+
+    ``camera``: the latest ``{"intrinsics", "mount"}`` seen in earlier records, used when this
+    record has none (they are written only when they change).
+    """
+    intr = rec.get("intrinsics") or (camera or {}).get("intrinsics")
+    mount = rec.get("mount") or (camera or {}).get("mount")
+    if intr is None or mount is None:
+        raise LogError(f"frame record #{rec.get('n')} has no intrinsics and none came before it")
+    return DepthFrame(t_s=rec["t_s"], depth_m=arrays["depth_m"], intrinsics=Intrinsics(**intr),
+                      mount=Mount(**mount), source=rec.get("source", ""), seq=rec.get("seq", 0),
                       left_grey=arrays.get("left_grey"), right_grey=arrays.get("right_grey"),
                       confidence=arrays.get("confidence"))
 

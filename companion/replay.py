@@ -260,9 +260,12 @@ def _replay(run_dir, info, cfg, records, frames, frame_recs, start, skipped, war
             wall_s = recorder.started_unix_s + (now_s - recorder.started_clock_s)
             recorder.tap("out", encoder.pack(kind, kwargs), wall_s)
 
+    camera: dict = {}
     for rec in records:
         k = rec.get("k")
         if k == "frame":
+            if "intrinsics" in rec:
+                camera = {"intrinsics": rec["intrinsics"], "mount": rec["mount"]}
             if start is None or rec["n"] < start:
                 continue
             started = True
@@ -270,7 +273,7 @@ def _replay(run_dir, info, cfg, records, frames, frame_recs, start, skipped, war
             if arrays is None:
                 holes.append(rec["n"])
                 continue
-            frame = rebuild_frame(rec, arrays)
+            frame = rebuild_frame(rec, arrays, camera)
             att, rng = rebuild_attitude(rec.get("attitude")), rebuild_range(rec.get("range"))
             if rec.get("autopilot") is not None and hasattr(pipeline, "set_autopilot"):
                 pipeline.set_autopilot(rec["autopilot"])

@@ -104,7 +104,10 @@ def test_run_folder_round_trip(tmp_path):
         assert back.dtype == np.float32 and back.shape == d.shape
         assert np.array_equal(back.view(np.uint32), d.view(np.uint32))
     assert np.array_equal(arrays[0]["left_grey"], grey) and "left_grey" not in arrays[1]
-    frame = rebuild_frame(frames[4], arrays[4])
+    # The camera's intrinsics and mount are written with the first frame and on change only.
+    assert "intrinsics" in frames[0] and "intrinsics" not in frames[4]
+    frame = rebuild_frame(frames[4], arrays[4], {"intrinsics": frames[0]["intrinsics"],
+                                                 "mount": frames[0]["mount"]})
     assert frame.intrinsics == INTR and frame.t_s == 0.4 and frame.seq == 4 and frame.source == "test"
 
 

@@ -28,13 +28,13 @@ def _cfg(**log) -> Config:
 
 
 def record_run(base: Path, cfg: Config, n_frames: int = 30, stale_after: int | None = None,
-               frame_queue: int = 64) -> Path:
+               frame_queue: int = 64, intrinsics=INTR) -> Path:
     """Drive the real pipeline the way the daemon does, recording every call and message.
 
     ``stale_after``: frames stop after this many, ticks go on, so the watchdog's one
     all-unknown message is part of the run.
     """
-    world = SimpleWorld(INTR, seed=3)
+    world = SimpleWorld(intrinsics, seed=3)
     pipe = make_pipeline(cfg)
     with RunRecorder.create(base, cfg, ["companion", "test"], mode="test", frame_queue=frame_queue) as rec:
         latest = None
@@ -51,7 +51,7 @@ def record_run(base: Path, cfg: Config, n_frames: int = 30, stale_after: int | N
                     rec.output("DISTANCE_SENSOR", now, kw)
                 latest = sample
             if stale_after is None or i < stale_after:
-                frame = DepthFrame(t, world.camera_depth_m(t, i), INTR, source="sim", seq=i)
+                frame = DepthFrame(t, world.camera_depth_m(t, i), intrinsics, source="sim", seq=i)
                 att = Attitude(t, 0.02 * np.sin(i / 5), 0.05 * np.cos(i / 7))
                 now = t + 0.015
                 rec.input_frame(frame, att, latest, now, "ardupilot")
