@@ -874,9 +874,22 @@ def run(args) -> int:
         return 0
 
 
+def _json_safe(x):
+    """NaN / inf become null: the output must be strict JSON for other tools."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        return _json_safe(x.item())
+    return x
+
+
 def _run(args) -> int:
     log, run_dir = load(args.path, args.strict)
-    summary = summarize(log, run_dir, args.gap, args.heartbeat_timeout)
+    summary = _json_safe(summarize(log, run_dir, args.gap, args.heartbeat_timeout))
     if args.json == "-":
         json.dump(summary, sys.stdout, indent=1, allow_nan=False, default=str)
         print()
@@ -884,7 +897,8 @@ def _run(args) -> int:
         print(format_summary(summary, args.gap, args.heartbeat_timeout))
         if args.json:
             try:
-                Path(args.json).write_text(json.dumps(summary, indent=1, default=str) + "\n", encoding="utf-8")
+                Path(args.json).write_text(json.dumps(summary, indent=1, allow_nan=False, default=str) + "\n",
+                                           encoding="utf-8")
             except OSError as exc:
                 raise LogError(f"cannot write '{args.json}': {exc.strerror}") from exc
             print(f"\njson      {args.json}")

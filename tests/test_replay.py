@@ -186,7 +186,6 @@ def test_bad_inputs_are_clear_errors(tmp_path):
     assert parse_tolerance(["2", "time_usec=10"]) == {"*": 2.0, "time_usec": 10.0}
 
 
-@pytest.mark.skipif(not FIXTURE.exists(), reason="fixture run not generated yet")
 def test_checked_in_run_still_gives_its_blessed_messages():
     """The regression test: a short recorded run and its blessed reference (tests/data/run-short).
 
