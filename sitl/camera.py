@@ -3,7 +3,8 @@
 Each capture ray-casts the left and right rectified views (exact geometry), exposes both through the
 low-light sensor model (shared auto exposure, independent noise) and runs real SGBM on the degraded
 pair: the depth's holes, edge fattening and noise come from the matching, never from noise added to
-the true depth. ``truth_m`` carries the exact depth of the left view.
+the true depth. ``truth_m`` carries the exact depth of the left view. ``sensor`` describes the native
+2 um pixel; a smaller output mode combines (2208 / width)^2 native pixels per output pixel.
 
 Intrinsics (see docs/sensors.md, rough focal lengths): HD720 1280x720 fx = fy = 528 px; VGA 672x376
 fx = fy = 264 px; the default 640x360 is HD720 scaled by one half (fx = 264 px). Baseline 120 mm.
@@ -25,6 +26,7 @@ from .stereo import StereoParams, match_depth
 from .vehicle import VehicleState
 
 BASELINE_M = 0.12
+NATIVE_WIDTH_PX = 2208           # HD2K: one output pixel = one 2 um sensor pixel
 HD720 = Intrinsics(528.0, 528.0, 639.5, 359.5, 1280, 720, BASELINE_M)
 VGA = Intrinsics(264.0, 264.0, 335.5, 187.5, 672, 376, BASELINE_M)
 RES_640x360 = HD720.scaled(640, 360)
@@ -71,7 +73,9 @@ class StereoCamera:
         self.scene = scene
         self.intrinsics = resolution if isinstance(resolution, Intrinsics) else intrinsics_for(resolution)
         self.mount = mount or Mount()
-        self.sensor = LowLightCamera(sensor)
+        # Output pixels combine native pixels (ZED 2 native width 2208 px at HD2K): more light each.
+        base = sensor or SensorParams()
+        self.sensor = LowLightCamera(base.binned(max(1.0, NATIVE_WIDTH_PX / self.intrinsics.width)))
         self.stereo = stereo or default_stereo(self.intrinsics)
         self.name = name
 

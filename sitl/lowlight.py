@@ -15,9 +15,12 @@ so the mean and variance of the 8-bit output (away from clipping) are
     mean_dn = black_level_dn + G * (mu_e + mu_dark)
     var_dn  = G^2 * (mu_e + mu_dark + read_noise_e^2) + 1/12        (G = gain * base_gain_dn_per_e)
 
-(``expected_stats`` returns exactly these.) The constants default to a ZED 2-like 2 um pixel behind an
-f/1.8 lens: at 1 lux and reflectance 0.5, exposure 1/30 s, about 11 photo-electrons reach a pixel, so
-0.1 lux (moonlit) gives about 1 electron — shot noise dominates, as in the real camera.
+(``expected_stats`` returns exactly these.) The constants default to the ZED 2's native pixel (2 um,
+OV4689-class, Bayer colour filter, so QE x filter ~0.35) behind its f/1.8 lens: at 1 lux, reflectance
+0.5 and 1/30 s about 6.6 photo-electrons reach one native pixel. Output modes smaller than the native
+2208 px width combine k x k native pixels (``SensorParams.binned``; sitl.camera does this: k = 1.73 at
+HD720, 3.45 at 640x360), so a 640x360 pixel collects about 79 electrons at 1 lux and 8 at 0.1 lux
+(moonlit): shot noise dominates, as in the real camera.
 
 Auto exposure mimics the camera's: both sensors of a stereo pair share one exposure and one gain, chosen
 from the expected mean signal (not from the noisy image, so it is deterministic): longest exposure up to
@@ -51,7 +54,7 @@ class SensorParams:
     pixel_pitch_m: float = 2.0e-6       # pixel side
     f_number: float = 1.8               # lens aperture N
     lens_transmission: float = 0.9      # T
-    quantum_efficiency: float = 0.6     # QE, averaged over the visible band
+    quantum_efficiency: float = 0.35    # QE x colour-filter transmission, averaged over the visible band
     full_well_e: float = 10000.0        # electrons at saturation
     read_noise_e: float = 2.0           # rms, referred to the input, at high gain
     dark_e_per_s: float = 5.0           # dark current at room temperature
@@ -61,6 +64,19 @@ class SensorParams:
     max_exposure_s: float = 1.0 / 30.0  # the frame time at 30 fps
     min_exposure_s: float = 1.0e-4
     target_dn: float = 110.0            # auto exposure aims the mean signal here
+
+    def binned(self, k: float) -> "SensorParams":
+        """The same sensor read out with k x k native pixels combined per output pixel (k >= 1).
+
+        Light per output pixel grows k^2 (pixel area), full well k^2, dark current k^2; read noise
+        adds in quadrature over k^2 reads (x k). The gain table keeps full well -> 255 at gain 1.
+        """
+        if not k >= 1.0:
+            raise DataError(f"binning factor {k!r}: must be >= 1")
+        return SensorParams(self.pixel_pitch_m * k, self.f_number, self.lens_transmission,
+                            self.quantum_efficiency, self.full_well_e * k * k, self.read_noise_e * k,
+                            self.dark_e_per_s * k * k, self.black_level_dn, self.base_gain_dn_per_e / (k * k),
+                            self.max_gain, self.max_exposure_s, self.min_exposure_s, self.target_dn)
 
     def electrons_per_lux_s(self) -> float:
         """Mean photo-electrons per (lux * second) for reflectance 1."""

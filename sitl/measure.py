@@ -154,9 +154,9 @@ def measure_zed(lux_levels=(300.0, 3.0, 0.3), seed: int = 0) -> dict:
     return out
 
 
-def measure_wall(lux_levels=(0.3, 3.0, 30.0), autopilot: str = "ardupilot", seed: int = 0) -> list[dict]:
+def measure_wall(lux_levels=(0.1, 0.3, 3.0, 30.0), autopilot: str = "ardupilot", seed: int = 0) -> list[dict]:
     from .scenarios import run_scenario
-    keep = ("light_lux", "autopilot", "min_clearance_m", "final_clearance_m", "collided", "stopped",
+    keep = ("light_lux", "autopilot", "min_clearance_m", "final_clearance_m", "final_speed_mps", "collided", "stopped",
             "violation_count", "mean_valid_depth_fraction", "frames", "wall_time_s", "margin_m")
     rows = []
     for lux in lux_levels:

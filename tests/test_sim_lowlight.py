@@ -83,3 +83,15 @@ def test_motion_blur_conserves_light_and_smears():
     assert np.count_nonzero(out[20] > 0) >= 8 and out[20].max() < 0.2
     assert np.count_nonzero(out[:, 20] > 0) == 1           # horizontal motion: no vertical smear
     assert SensorParams().electrons_per_lux_s() > 0
+
+
+def test_binning_collects_more_light_and_keeps_the_formulas():
+    native, binned = SensorParams(), SensorParams().binned(2.0)
+    assert binned.electrons_per_lux_s() == pytest.approx(4 * native.electrons_per_lux_s())
+    cam = LowLightCamera(binned)
+    exp = Exposure(1.0 / 30.0, 16.0)
+    mean, var = cam.expected_stats(0.5, 3.0, exp)
+    img = cam.expose(FLAT, 3.0, np.random.default_rng(3), exp.exposure_s, exp.gain).astype(float)
+    assert img.mean() == pytest.approx(mean, abs=0.1) and img.var() == pytest.approx(var, rel=0.05)
+    with pytest.raises(DataError):
+        SensorParams().binned(0.5)
