@@ -86,6 +86,7 @@ _ATTITUDE_WATCHDOG_S = 2.0
 _HEARTBEAT_GAP_S = 1.8       # autopilots beat at 1 Hz: a longer gap means it was silent or rebooted
 _REJECTED_RETRY_S = 5.0
 _ECHO_MAX_AGE_S = 2.0
+_REBOOT_BACKSTEP_MS = 100    # time_boot_ms stepping back by more than this = the autopilot rebooted
 _HISTORY_S = 5.0
 _BACKOFF_FIRST_S = 0.1
 _BACKOFF_MAX_S = 5.0
@@ -804,7 +805,7 @@ class MavlinkLink:
     def _note_boot_ms(self, boot_ms: int, now: float) -> None:
         with self._state_lock:
             last = self._st.time_boot_ms
-            if last is not None and boot_ms + 1000 < last:
+            if last is not None and boot_ms + _REBOOT_BACKSTEP_MS < last:
                 # the autopilot's clock went back: it rebooted and forgot our requests
                 self._st.reboots += 1
                 self._reset_requests()

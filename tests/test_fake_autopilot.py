@@ -86,7 +86,8 @@ def send_good_stream(link, flavour, duration_s=1.0):
 def test_full_session(pair):
     fake, link = pair
     flavour = fake.flavour
-    echoes = []
+    echoes, stamps = [], []
+    link.on_message("ATTITUDE", lambda msg, t_s: stamps.append((msg.time_boot_ms, t_s, time.monotonic())))
     link.on_message("DISTANCE_SENSOR", lambda msg, t_s: echoes.append((msg.orientation, msg.current_distance)))
     assert link.wait_connected(3.0)
     st = link.status()
@@ -104,6 +105,12 @@ def test_full_session(pair):
     st = link.status()
     assert st.timesync_rtt_s >= 0
     assert st.timesync_offset_s == pytest.approx(-fake._boot_t0, abs=0.02)
+    # ATTITUDE is stamped at its measurement time, mapped through the timesync offset: the
+    # autopilot's time_boot_ms (ms-truncated) on our clock, never after its receipt
+    n = len(stamps)
+    assert wait(lambda: len(stamps) > n + 5)
+    for boot_ms, t_s, rx_s in stamps[n + 1:]:
+        assert boot_ms * 1e-3 + fake._boot_t0 - 0.002 <= t_s <= rx_s
     # correct messages are judged clean
     send_good_stream(link, flavour, 1.0)
     assert wait(lambda: len(fake.messages("HEARTBEAT")) >= 4, 4.0)
@@ -167,6 +174,7 @@ def test_reboot_is_survived_and_streams_are_asked_again(pair):
     n = link.status().attitude_count
     assert wait(lambda: link.status().attitude_count > n + 5)
     assert link.status().time_boot_ms < boot_before + 1000
+    assert link.status().reboots == 1
     assert fake.violations() == []
 
 
@@ -221,3 +229,28 @@ def test_command_line_prints_a_judged_summary():
     assert "fake px4 autopilot" in out
     assert "received HEARTBEAT" in out
     assert "no contract violations" in out
+
+
+@pytest.mark.parametrize("pair", [("ardupilot", 1, {}, {})], indirect=True)
+def test_without_timesync_replies_attitude_is_stamped_on_receipt(pair):
+    fake, link = pair
+    fake.faults["no_timesync_reply"] = True
+    stamps = []
+    link.on_message("ATTITUDE", lambda msg, t_s: stamps.append((t_s, time.monotonic())))
+    assert link.wait_connected(3.0)
+    assert wait(lambda: len(stamps) > 10)
+    st = link.status()
+    assert st.timesync_offset_s is None and st.timesync_samples == 0
+    assert all(rx - 0.05 <= t_s <= rx for t_s, rx in stamps)
+    assert link.attitude_at(stamps[-1][0]) is not None
+
+
+@pytest.mark.parametrize("pair", [("px4", 1, {}, {"seed": 3})], indirect=True)
+def test_a_lossy_link_keeps_working(pair):
+    fake, link = pair
+    fake.faults["drop_tx_fraction"] = 0.3          # the autopilot's packets are lost 30 % of the time
+    assert link.wait_connected(4.0)
+    assert wait(lambda: link.status().attitude_count > 20, 4.0)
+    # lost acknowledgements are made up for by asking again
+    assert wait(lambda: set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}, 5.0)
+    assert link.status().alive
