@@ -225,7 +225,8 @@ class FakeAutopilot:
             msgs = {}
             for mtype, n in sorted(self._counts.items()):
                 span = self._last[mtype] - self._first[mtype]
-                msgs[mtype] = {"count": n, "rate_hz": round((n - 1) / span, 2) if n > 1 and span > 0 else None}
+                # a rate needs a span to mean anything (two requests sent back to back are not 5 kHz)
+                msgs[mtype] = {"count": n, "rate_hz": round((n - 1) / span, 2) if n > 2 and span >= 0.5 else None}
             hb = msgs.get("HEARTBEAT", {"count": 0, "rate_hz": None})
             return {
                 "url": self.url, "flavour": self.flavour, "sysid": self._sysid,

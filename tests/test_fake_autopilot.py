@@ -254,3 +254,19 @@ def test_a_lossy_link_keeps_working(pair):
     # lost acknowledgements are made up for by asking again
     assert wait(lambda: set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}, 5.0)
     assert link.status().alive
+
+
+def test_link_listening_and_autopilot_speaking_first():
+    """PX4 SITL style: the autopilot sends to a port the companion listens on (udpin)."""
+    port = free_udp_port()
+    link = MavlinkLink(LinkConfig(url=f"udpin:127.0.0.1:{port}")).open()
+    fake = FakeAutopilot(f"udpout:127.0.0.1:{port}", flavour="px4", sysid=2).start()
+    try:
+        assert link.wait_connected(3.0)
+        assert link.status().target_sysid == 2
+        assert wait(lambda: link.status().attitude_count > 0)
+        assert wait(lambda: fake.count("HEARTBEAT") >= 1, 2.5)
+        assert fake.violations() == []
+    finally:
+        fake.stop()
+        link.close()
