@@ -24,25 +24,29 @@ Values follow docs/autopilot-contract.md exactly:
   max_distance + 1 observed and free
   min..max         the nearest obstacle, too-close returns clamped to min; never 0
 
-Per-pixel classification (Z = depth_m):
-  Z > 0 finite, range <= max, height in band   obstacle at that range
+Per-pixel classification (Z = depth_m, r = horizontal range, h = height):
+  Z > 0, floor(r) <= max, h in the band        obstacle at r (clamped up to min)
   Z = -inf (ZED "too close")                   obstacle at min_distance
-  Z > 0 beyond max or Z = +inf, and the ray's
-  height at range = max_distance is in band    free evidence (max + 1)
+  Z > 0 with floor(r) > max, or Z = +inf, on
+  a ray that stays in the band out to max + 1  free evidence (max + 1)
   anything else (NaN, 0, negative, floor or
   ceiling points, excluded pixels)             ignored: says nothing
 A sector with at least ``min_points`` obstacle-or-free pixels is observed.
+The band test is done as a per-ray range limit (h = r * slope), so all three
+cases are one comparison per pixel, and shortening any depth can only lower
+an element — the property tests check exactly that.
 
 Speed: everything that depends only on (intrinsics, mount, roll, pitch,
-layout, band) is a cached per-pixel table; the per-frame work is a dozen
-vectorised float32 operations and one ``np.bincount`` over (sector, cm)
-keys, which gives the exact per-sector minimum in whole centimetres without
-``np.minimum.at``.
+layout, band) is a per-pixel table (built once per attitude, a few kept);
+the per-frame work is a handful of cv2 operations into preallocated arrays
+and one ``np.bincount`` over (element, cm) keys, which gives the exact
+per-element minimum in whole centimetres and the point count in one pass.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -209,34 +213,67 @@ def resolve_layout_kind(configured: str, autopilot: str | None) -> str:
 # --- cached per-pixel tables -------------------------------------------------------------
 @dataclass(frozen=True)
 class _Tables:
-    base: np.ndarray       # float32 HxW: (row + 1) * nbins - min_cm; rows 0 and 73 are outside
+    base: np.ndarray       # int32 HxW: (row + 1) * nbins - min_cm; rows 0 and 73 lie outside
     k100: np.ndarray       # float32 HxW: horizontal cm per metre of Z
-    up: np.ndarray         # float32 HxW: height (m, up) per metre of Z
-    free_ok: np.ndarray    # uint8 HxW, 255 = the ray stays inside the band out to max_distance
-    nbins: int             # bins per row: min..max cm, max + 1 (free), one uncounted dump bin
+    r_limit: np.ndarray    # float32 HxW: largest range (cm) still in the band; inf if free-capable
+    nbins: int             # bins per row: min..max cm, then max + 1 (free)
 
 
+class _Workspace:
+    """Scratch arrays for one image size, reused every frame.
+
+    Fresh 1 MB arrays cost a page fault per 4 KiB page — on a busy 2-core
+    machine that was half the run time — so every temporary is preallocated
+    and written with ``out=`` / ``dst=``. Guarded by ``_LOCK``.
+    """
+
+    def __init__(self, shape: tuple[int, int]):
+        self.shape = shape
+        f32 = lambda: np.empty(shape, np.float32)          # noqa: E731
+        self.fa, self.fb, self.fc, self.fd = f32(), f32(), f32(), f32()
+        self.take, self.u8 = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+        self.cm, self.keys = np.empty(shape, np.int32), np.empty(shape, np.int32)
+        self.keys64 = np.empty(shape[0] * shape[1], np.intp)
+        self.r_floor = np.full(shape, np.finfo(np.float32).tiny, np.float32)  # range > 0
+        self.spare: list[_Tables] = []                     # evicted tables, buffers to reuse
+
+    def new_tables_arrays(self):
+        if self.spare:
+            t = self.spare.pop()
+            return t.base, t.k100, t.r_limit
+        return (np.empty(self.shape, np.int32), np.empty(self.shape, np.float32),
+                np.empty(self.shape, np.float32))
+
+
+_LOCK = threading.Lock()
 _CACHE: "OrderedDict[tuple, _Tables]" = OrderedDict()
-_CACHE_SIZE = 8
+_CACHE_SIZE = 4
+_WORK: dict[tuple[int, int], _Workspace] = {}
 _ROWS = COUNT + 2          # row 0: left of the layout, rows 1..72: elements, row 73: right of it
 
 
 def clear_cache() -> None:
-    """Forget the cached per-pixel tables (tests; a changed calibration)."""
-    _CACHE.clear()
+    """Forget the cached per-pixel tables and scratch arrays (tests; a new calibration)."""
+    with _LOCK:
+        _CACHE.clear()
+        _WORK.clear()
 
 
 def _below(x: float) -> float:
-    """The largest float32 below ``x`` (cv2.inRange bounds are inclusive)."""
+    """The largest float32 below ``x``."""
     return float(np.nextafter(np.float32(x), np.float32(-np.inf)))
 
 
-def _outer(row_coef: np.ndarray, col_coef: np.ndarray) -> np.ndarray:
-    """float32 HxW ``row_coef[v] + col_coef[u]``."""
-    return np.add.outer(row_coef.astype(np.float32), col_coef.astype(np.float32))
+def _outer(row_coef: np.ndarray, col_coef: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[v, u] = row_coef[v] + col_coef[u]`` in float32."""
+    return np.add(row_coef.astype(np.float32)[:, None], col_coef.astype(np.float32)[None, :], out=out)
 
 
-def _tables(intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
+def _inverse(x: float) -> float:
+    return math.inf if x == 0.0 else 1.0 / x
+
+
+def _tables(w: _Workspace, intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
             layout: SectorLayout, cfg: ObstacleConfig) -> _Tables:
     key = (intr, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
            cfg.min_distance_cm, cfg.max_distance_cm)
@@ -244,6 +281,7 @@ def _tables(intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
+    base, k100, r_limit = w.new_tables_arrays()
     # Rotate the levelled frame so the layout's middle is straight ahead: atan2 in
     # (-180, 180] then needs no wrap-around, and f = bearing / increment + 36 is the
     # fractional element index (inside the layout iff 0 <= f < 72).
@@ -253,33 +291,39 @@ def _tables(intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
     # outer sum of a row term and a column term (exact; no per-pixel matrix product).
     a = (np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx
     b = (np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy
-    x100 = _outer(100.0 * m[0, 2] * b, 100.0 * (m[0, 0] + m[0, 1] * a))
-    y100 = _outer(100.0 * m[1, 2] * b, 100.0 * (m[1, 0] + m[1, 1] * a))
-    up = _outer(-m[2, 2] * b, -(m[2, 0] + m[2, 1] * a))
-    k100 = cv2.magnitude(x100, y100)
-    f = np.arctan2(y100, x100)
-    f = cv2.addWeighted(f, math.degrees(1.0) / layout.increment_deg, f, 0.0, layout.count / 2.0)
+    x100 = _outer(100.0 * m[0, 2] * b, 100.0 * (m[0, 0] + m[0, 1] * a), w.fa)
+    y100 = _outer(100.0 * m[1, 2] * b, 100.0 * (m[1, 0] + m[1, 1] * a), w.fb)
+    k100 = cv2.magnitude(x100, y100, k100)
+    f = np.arctan2(y100, x100, out=w.fc)
+    f = cv2.addWeighted(f, math.degrees(1.0) / layout.increment_deg, f, 0.0, layout.count / 2.0, dst=f)
     if layout.kind == "px4":  # full circle: a bearing exactly 180 degrees from mid is element 0
-        cv2.subtract(f, float(layout.count), dst=f, mask=cv2.compare(f, float(layout.count), cv2.CMP_GE))
-    row = np.floor(f)
-    row = cv2.min(cv2.max(row, -1.0), float(COUNT))   # -1 and 72: outside, left and right
-    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 3
-    base = cv2.addWeighted(row, float(nbins), row, 0.0, float(nbins - cfg.min_distance_cm))
-    # Free evidence: the ray stays inside the band out to the farthest range that
-    # is still reported as an obstacle, i.e. its slope (m per cm of range) lies in
-    # [low, high] / (max + 1). The band holds 0 (the camera), so every closer point
-    # of such a ray is in the band too: shortening its depth turns free evidence
-    # into an obstacle, never into nothing. The 1e-5 margin absorbs float32 rounding.
-    slope = cv2.divide(up, k100)
-    shrink = (1.0 - 1e-5) / (cfg.max_distance_cm + 1)
-    free_ok = cv2.inRange(slope, cfg.band_low_m * shrink, cfg.band_high_m * shrink)
-    free_ok &= cv2.compare(k100, 0.0, cv2.CMP_GT)     # cv2.divide gives 0 for a vertical ray
-    tables = _Tables(base, k100, up, free_ok, nbins)
-    for arr in (base, k100, up, free_ok):
-        arr.setflags(write=False)
+        cv2.compare(f, float(layout.count), cv2.CMP_GE, dst=w.u8)
+        f = cv2.subtract(f, float(layout.count), dst=f, mask=w.u8)
+    np.floor(f, out=f)
+    np.clip(f, -1.0, float(COUNT), out=f)             # -1 and 72: outside, left and right
+    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
+    f = cv2.addWeighted(f, float(nbins), f, 0.0, float(nbins - cfg.min_distance_cm), dst=f)
+    np.copyto(base, f, casting="unsafe")               # whole numbers: exact
+    # The band as a range limit along each ray: height h = Z * up and range r = Z * k,
+    # so low <= h <= high  <=>  r <= k / s with s = max(up / high, up / low) >= 0
+    # (the band holds 0). up / high and up / low are outer sums themselves.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_hi, inv_lo = _inverse(cfg.band_high_m), _inverse(cfg.band_low_m)
+        u_hi = _outer(-m[2, 2] * inv_hi * b, -(m[2, 0] + m[2, 1] * a) * inv_hi, w.fa)
+        u_lo = _outer(-m[2, 2] * inv_lo * b, -(m[2, 0] + m[2, 1] * a) * inv_lo, w.fb)
+        s = np.fmax(u_hi, u_lo, out=w.fa)
+        r_band = np.divide(k100, s, out=w.fb)          # s = 0: a level ray, no limit
+    # A ray still in the band at max + 1 can prove free space: lift its limit to inf
+    # so points beyond max (and +inf) are taken, as max + 1. Shortening such a ray's
+    # depth then always gives an obstacle, never nothing (monotone by construction).
+    cv2.threshold(r_band, _below(cfg.max_distance_cm + 1), math.inf, cv2.THRESH_BINARY, dst=w.fc)
+    r_limit = cv2.max(r_band, w.fc, dst=r_limit)
+    tables = _Tables(base, k100, r_limit, nbins)
     _CACHE[key] = tables
     if len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
+        _, old = _CACHE.popitem(last=False)
+        if old.base.shape == w.shape:
+            w.spare.append(old)
     return tables
 
 
@@ -321,29 +365,33 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
         d = obstacle_distances_cm(depth_m, intr, mount, att.roll_rad, att.pitch_rad, layout, cfg)
     """
     z = _check_inputs(depth_m, intrinsics, exclude_mask)
-    t = _tables(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
-    lo_cm, free_cm = float(cfg.min_distance_cm), float(cfg.max_distance_cm + 1)
-    # cv2 does the elementwise work (2-4x faster than numpy here); NaN fails every
-    # comparison, so invalid pixels drop out without a separate mask.
-    r_cm = cv2.multiply(z, t.k100)          # horizontal range, cm
-    h_m = cv2.multiply(z, t.up)             # height above the camera, m, up positive
-    take = cv2.inRange(h_m, cfg.band_low_m, cfg.band_high_m)
-    # 0 < range and floor(range) <= max: an obstacle (Z <= 0 gives range <= 0: invalid)
-    take &= cv2.inRange(r_cm, float(np.finfo(np.float32).tiny), _below(free_cm))
-    take |= cv2.compare(r_cm, free_cm, cv2.CMP_GE) & t.free_ok   # beyond max or +inf: free
-    take |= cv2.compare(z, -math.inf, cv2.CMP_EQ)                 # -inf: too close
-    if exclude_mask is not None:
-        take &= cv2.compare(exclude_mask.view(np.uint8), 0, cv2.CMP_EQ)
-    v = np.clip(r_cm, lo_cm, free_cm)       # too close -> min, free (+inf too) -> max + 1
-    np.floor(v, out=v)                      # whole cm, rounded toward the vehicle
-    v = cv2.add(v, t.base)                  # (row + 1) * nbins + (cm - min), exact in float32
-    keys = np.full(v.shape, float(t.nbins - 1), dtype=np.float32)   # row 0's dump bin
-    cv2.copyTo(v, take, keys)
-    counts = np.bincount(keys.astype(np.intp).ravel(), minlength=_ROWS * t.nbins)
-    counts = counts.reshape(_ROWS, t.nbins)[1:COUNT + 1, :-1]
+    lo_cm, hi_cm = cfg.min_distance_cm, cfg.max_distance_cm
+    with _LOCK:
+        w = _WORK.get(z.shape)
+        if w is None:
+            w = _WORK[z.shape] = _Workspace(z.shape)
+        t = _tables(w, intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
+        # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails every
+        # comparison, so invalid pixels drop out without a separate mask.
+        r_cm = cv2.multiply(z, t.k100, dst=w.fd)                 # horizontal range, cm
+        take = cv2.inRange(r_cm, w.r_floor, t.r_limit, dst=w.take)  # in band (or free), Z > 0
+        take = cv2.bitwise_or(take, cv2.compare(z, -math.inf, cv2.CMP_EQ, dst=w.u8), dst=take)  # too close
+        if exclude_mask is not None:
+            take = cv2.bitwise_and(take, cv2.compare(exclude_mask.view(np.uint8), 0, cv2.CMP_EQ, dst=w.u8),
+                               dst=take)
+        # Truncation is floor here (all positive): whole cm, rounded toward the vehicle;
+        # too close (-inf) -> min; beyond max (and +inf) -> max + 1 = free.
+        np.clip(r_cm, lo_cm, hi_cm + 1, out=r_cm)
+        with np.errstate(invalid="ignore"):                      # NaN casts to garbage; never taken
+            np.copyto(w.cm, r_cm, casting="unsafe")
+        w.keys.fill(0)                                           # row 0, outside: never counted
+        keys = cv2.add(w.cm, t.base, dst=w.keys, mask=take)
+        np.copyto(w.keys64, keys.ravel())                      # bincount wants intp
+        counts = np.bincount(w.keys64, minlength=_ROWS * t.nbins)
+    counts = counts.reshape(_ROWS, t.nbins)[1:COUNT + 1]
     n = counts.sum(axis=1)
     first = np.argmax(counts > 0, axis=1)
-    out = np.where(n >= cfg.min_points, first + cfg.min_distance_cm, UNKNOWN_CM)
+    out = np.where(n >= cfg.min_points, first + lo_cm, UNKNOWN_CM)
     return out.astype(np.uint16)
 
 

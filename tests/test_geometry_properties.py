@@ -26,8 +26,9 @@ angles_rad = st.floats(-0.6, 0.6)
 mounts = st.builds(Mount, yaw_deg=st.floats(-180.0, 180.0), pitch_deg=st.floats(-30.0, 30.0),
                    roll_deg=st.floats(-20.0, 20.0))
 cfgs = st.builds(ObstacleConfig, min_distance_cm=st.integers(1, 200), max_distance_cm=st.integers(300, 3000),
-                 band_low_m=st.floats(-2.0, 0.0), band_high_m=st.floats(0.01, 2.0),
-                 min_points=st.integers(1, 6))
+                 band_low_m=st.one_of(st.just(0.0), st.floats(-2.0, 0.0)),
+                 band_high_m=st.one_of(st.just(0.0), st.floats(1e-3, 2.0)),
+                 min_points=st.integers(1, 6)).filter(lambda c: c.band_low_m < c.band_high_m)
 kinds = st.sampled_from(["fov", "px4"])
 masks = st.one_of(st.none(), hnp.arrays(np.bool_, (H, W)))
 
