@@ -471,7 +471,7 @@ def _run_summary(run_dir: Path, info: dict) -> dict:
     return {"path": str(run_dir), "mode": info.get("mode"), "started_utc": info.get("started_utc"),
             "stopped_utc": info.get("stopped_utc"), "version": ver.get("companion"), "git": ver.get("git"),
             "enhancer": cfg.get("enhancer", {}).get("name"), "layout": cfg.get("obstacle", {}).get("layout"),
-            "recorder_stats": info.get("stats")}
+            "recorder_stats": info.get("stats"), "last_write_error": info.get("last_write_error")}
 
 
 def _add_run_records(out: dict, run_dir: Path, info: dict, log: Tlog | None, t0: float) -> None:
@@ -562,7 +562,11 @@ def format_summary(s: dict, gap_s: float = 0.5, heartbeat_timeout_s: float = 2.0
         if st:
             L.append(f"recorder  {st.get('frames_stored', 0)} frames stored, {st.get('frames_dropped', 0)} dropped "
                      f"(queue full), {st.get('chunks_removed', 0)} chunks rotated out, "
-                     f"{st.get('records_dropped', 0)} records dropped")
+                     f"{st.get('records_dropped', 0)} records dropped"
+                     + (f", {st['frames_stored_raw']} stored uncompressed (writer behind)"
+                        if st.get("frames_stored_raw") else "")
+                     + (f", {st['write_errors']} WRITE ERRORS (last: {r.get('last_write_error')})"
+                        if st.get("write_errors") else ""))
     for w in s.get("warnings", []):
         L.append(f"WARNING   {w}")
     if s.get("messages"):

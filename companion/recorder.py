@@ -59,7 +59,8 @@ FRAMES_DIR = "frames"
 FLUSH_PERIOD_S = 0.9          # fsync at most once per second; loses < ~1 s on a crash
 CHUNK_PERIOD_S = 1.0          # a frame chunk is closed (readable) after this long
 RECORD_QUEUE_SIZE = 20000     # light records (tlog packets, events, pipeline calls)
-FRAME_QUEUE_SIZE = 4          # frames waiting for compression (each ~1 MB)
+FRAME_QUEUE_SIZE = 32         # frames waiting to be written ...
+FRAME_QUEUE_BYTES = 64 * 2**20  # ... and at most this many bytes of them (2 s of 640x360 depth + greys)
 MB = 1_000_000                # disk_budget_mb is in SI megabytes, like card sizes
 
 ARRAY_FIELDS = ("depth_m", "left_grey", "right_grey", "confidence")
@@ -194,13 +195,18 @@ def _mode_from_argv(argv) -> str:
 
 
 # --- frame storage ----------------------------------------------------------------------
-def _write_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
+def _write_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray, compress: bool = True) -> None:
     if arr.dtype == np.float32:
         # Byte planes compress far better than interleaved float bytes; exact round trip.
         arr = np.ascontiguousarray(arr).view(np.uint8).reshape(arr.shape + (4,))
         arr = np.ascontiguousarray(np.moveaxis(arr, -1, 0))
         name += SHUFFLE_SUFFIX
-    with zf.open(name + ".npy", "w", force_zip64=True) as f:
+    info = zipfile.ZipInfo(name + ".npy", date_time=time.gmtime()[:6])
+    info.compress_type = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    # Level 1: most of deflate's gain on shuffled depth at a fraction of its time
+    # (Python 3.11 names the slot _compresslevel; 3.13 adds compress_level).
+    setattr(info, "compress_level" if hasattr(zipfile.ZipInfo, "compress_level") else "_compresslevel", 1)
+    with zf.open(info, "w", force_zip64=True) as f:
         np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
 
 
@@ -278,11 +284,12 @@ class _FrameStore:
             if path.name.startswith("chunk-"):
                 self.stats["chunks_removed"] += 1
 
-    def add(self, n: int, arrays: dict[str, np.ndarray], now_s: float) -> None:
+    def add(self, n: int, arrays: dict[str, np.ndarray], now_s: float, compress: bool = True) -> None:
+        """Store one frame; ``compress=False`` when behind (storing raw is several times faster)."""
         raw = sum(a.nbytes for a in arrays.values())
         # Estimate this frame's compressed size from the last one (raw size for the first),
         # with a margin for the zip directory written at close.
-        estimate = int((self.last_frame_bytes or raw) * 1.2) + 4096
+        estimate = int((self.last_frame_bytes if compress and self.last_frame_bytes else raw) * 1.2) + 4096
         if estimate > self.budget:
             self.stats["frames_over_budget"] += 1
             return
@@ -300,9 +307,12 @@ class _FrameStore:
             self.zf_opened_s = now_s
         before = self._open_bytes()
         for name, arr in arrays.items():
-            _write_array(self.zf, f"{n}_{name}", arr)
+            _write_array(self.zf, f"{n}_{name}", arr, compress)
         self.zf.fp.flush()
-        self.last_frame_bytes = self._open_bytes() - before
+        if compress:
+            self.last_frame_bytes = self._open_bytes() - before
+        else:
+            self.stats["frames_stored_raw"] += 1
         self.stats["frames_stored"] += 1
         self._rotate(0)  # the frame came out larger than estimated
         if self.preview_every_n and n % self.preview_every_n == 0 and "depth_m" in arrays:
@@ -337,7 +347,8 @@ class RunRecorder:
         self.mode = mode
         self.clock = clock
         self.stats: dict[str, int] = {
-            "records_dropped": 0, "frames_dropped": 0, "frames_stored": 0, "frames_over_budget": 0,
+            "records_dropped": 0, "frames_dropped": 0, "frames_stored": 0, "frames_stored_raw": 0,
+            "frames_over_budget": 0,
             "frame_files_removed": 0, "chunks_removed": 0, "tlog_packets": 0, "tlog_bad_bytes": 0,
             "events": 0, "write_errors": 0}
         self._lock = threading.Lock()
@@ -347,6 +358,8 @@ class RunRecorder:
         self._closed = False
         self._records: queue.Queue = queue.Queue(RECORD_QUEUE_SIZE)
         self._frames: queue.Queue = queue.Queue(frame_queue)
+        self._frame_queue = frame_queue
+        self._queued_bytes = 0          # bytes of frames waiting (under self._lock)
         self._store_frames = bool(getattr(cfg.log, "replay_frames", True))
         frames_dir = self.path / FRAMES_DIR
         frames_dir.mkdir(parents=True, exist_ok=True)
@@ -381,8 +394,10 @@ class RunRecorder:
                mode: str | None = None, frame_queue: int = FRAME_QUEUE_SIZE) -> "RunRecorder":
         """Make ``base_dir/<UTC yyyymmddThhmmssZ>-<mode>/`` (a ``-2``.. suffix if taken) and start.
 
-        ``frame_queue``: frames that may wait for compression before new ones are dropped
-        (each holds a copy of the frame's arrays, about 1 MB at 640x360).
+        ``frame_queue``: frames that may wait to be written before new ones are dropped
+        (each holds a copy of the frame's arrays, about 1 MB at 640x360; at most
+        ``FRAME_QUEUE_BYTES`` in all). When a quarter of either limit is waiting, frames are
+        stored uncompressed until the writer has caught up.
         """
         mode = mode or _mode_from_argv(argv)
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
@@ -429,12 +444,18 @@ class RunRecorder:
             self._frame_n += 1
             stored = False
             if self._store_frames and not self._closed:
-                arrays = {name: np.array(getattr(frame, name), copy=True)  # sources may reuse buffers
-                          for name in ARRAY_FIELDS if getattr(frame, name) is not None}
-                try:
-                    self._frames.put_nowait((n, arrays))
-                    stored = True
-                except queue.Full:
+                size = sum(np.asarray(getattr(frame, name)).nbytes for name in ARRAY_FIELDS
+                           if getattr(frame, name) is not None)
+                if self._queued_bytes + size <= FRAME_QUEUE_BYTES or self._queued_bytes == 0:
+                    arrays = {name: np.array(getattr(frame, name), copy=True)  # sources may reuse buffers
+                              for name in ARRAY_FIELDS if getattr(frame, name) is not None}
+                    try:
+                        self._frames.put_nowait((n, arrays, size))
+                        self._queued_bytes += size
+                        stored = True
+                    except queue.Full:
+                        pass
+                if not stored:
                     self.stats["frames_dropped"] += 1
             meta = frame_meta(frame)
             # Intrinsics and mount are written when they change (first frame included), not per frame.
@@ -481,7 +502,7 @@ class RunRecorder:
                 try:
                     self._write_record(item)
                     dirty = True
-                except (OSError, ValueError, TypeError) as exc:
+                except Exception as exc:  # noqa: BLE001 - e.g. a full card; never kill the writer
                     self.stats["write_errors"] += 1
                     self._last_error = f"{type(exc).__name__}: {exc}"
             now = time.monotonic()
@@ -519,20 +540,25 @@ class RunRecorder:
     def _frame_writer(self) -> None:
         while True:
             try:
-                n, arrays = self._frames.get(timeout=0.2)
+                n, arrays, size = self._frames.get(timeout=0.2)
             except queue.Empty:
                 if self._store.zf is not None and time.monotonic() - self._store.zf_opened_s >= CHUNK_PERIOD_S:
                     self._safe(self._store.close_chunk)
                 if self._closed and self._frames.empty():
                     break
                 continue
-            self._safe(lambda: self._store.add(n, arrays, time.monotonic()))
+            # Behind (a quarter of the queue waiting): store raw rather than drop frames later.
+            behind = (self._frames.qsize() >= max(self._frame_queue // 4, 1)
+                      or self._queued_bytes > FRAME_QUEUE_BYTES // 4)
+            self._safe(lambda: self._store.add(n, arrays, time.monotonic(), compress=not behind))
+            with self._lock:
+                self._queued_bytes -= size
         self._safe(self._store.close_chunk)
 
     def _safe(self, fn) -> None:
         try:
             fn()
-        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        except Exception as exc:  # noqa: BLE001 - a full card or a bug must not kill the writer thread
             self.stats["write_errors"] += 1
             self._last_error = f"{type(exc).__name__}: {exc}"
 
@@ -557,6 +583,7 @@ class RunRecorder:
             f.close()
         self._run_info["stopped_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat()
         self._run_info["stats"] = dict(self.stats)
+        self._run_info["last_write_error"] = self._last_error
         self._run_info["frames_bytes"] = self._store.total_bytes()
         self._write_run_json()
 

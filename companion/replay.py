@@ -83,10 +83,12 @@ class KindReport:
     first_differing: int | None
     differences: list[Difference] = field(default_factory=list)   # of the first few differing messages
     fields: dict[str, int] = field(default_factory=dict)          # field -> differing messages
+    missing: list[int] = field(default_factory=list)              # expected messages with no partner
+    extra: list[int] = field(default_factory=list)                # replayed messages with no partner
 
     @property
     def ok(self) -> bool:
-        return self.expected_count == self.actual_count and self.differing_messages == 0
+        return not self.missing and not self.extra and self.differing_messages == 0
 
 
 def _normalise(msg: dict) -> dict:
@@ -103,26 +105,51 @@ def _within(a, b, tol: float) -> bool:
     return a == b or abs(a - b) <= tol
 
 
+# Messages are matched by their own timestamp when it is unique on both sides, so a frame the
+# recorder lost shows up as one missing message instead of shifting every message after it.
+MATCH_KEYS = {"OBSTACLE_DISTANCE": "time_usec", "DISTANCE_SENSOR": "time_boot_ms"}
+
+
+def _pairs(expected: list[dict], actual: list[dict], key: str | None):
+    """(pairs of indices, expected indices unmatched, actual indices unmatched)."""
+    if key is not None:
+        ek = [m.get(key) for m in expected]
+        ak = [m.get(key) for m in actual]
+        if None not in ek and None not in ak and len(set(ek)) == len(ek) and len(set(ak)) == len(ak):
+            where = {k: j for j, k in enumerate(ak)}
+            pairs = [(i, where[k]) for i, k in enumerate(ek) if k in where]
+            matched = {j for _i, j in pairs}
+            return (pairs, [i for i, k in enumerate(ek) if k not in where],
+                    [j for j in range(len(ak)) if j not in matched])
+    n = min(len(expected), len(actual))
+    return [(i, i) for i in range(n)], list(range(n, len(expected))), list(range(n, len(actual)))
+
+
 def compare_messages(kind: str, expected: list[dict], actual: list[dict], ignore: set[str],
                      tolerance: dict[str, float], keep: int = 3) -> KindReport:
-    """Compare two message lists of one kind, in order. ``tolerance``: field -> absolute, '*' = any field."""
-    n = min(len(expected), len(actual))
-    rep = KindReport(kind, len(expected), len(actual), n, 0, None)
+    """Compare two message lists of one kind. ``tolerance``: field -> absolute, '*' = any field.
+
+    Messages are paired by ``MATCH_KEYS[kind]`` when that field is compared and unique on both
+    sides, else in order. Message numbers in the report are positions in ``expected``.
+    """
+    key = MATCH_KEYS.get(kind)
+    pairs, missing, extra = _pairs(expected, actual, None if key in ignore else key)
+    rep = KindReport(kind, len(expected), len(actual), len(pairs), 0, None, missing=missing, extra=extra)
     default_tol = tolerance.get("*", 0.0)
-    for i in range(n):
-        e, a = expected[i], actual[i]
+    for i, j in pairs:
+        e, a = expected[i], actual[j]
         diffs: list[Difference] = []
-        for key in sorted(set(e) | set(a)):
-            if key in ignore:
+        for name in sorted(set(e) | set(a)):
+            if name in ignore:
                 continue
-            tol = tolerance.get(key, default_tol)
-            ev, av = e.get(key, "<missing>"), a.get(key, "<missing>")
+            tol = tolerance.get(name, default_tol)
+            ev, av = e.get(name, "<missing>"), a.get(name, "<missing>")
             if isinstance(ev, list) and isinstance(av, list) and len(ev) == len(av):
-                for j, (x, y) in enumerate(zip(ev, av)):
+                for k, (x, y) in enumerate(zip(ev, av)):
                     if not _within(x, y, tol):
-                        diffs.append(Difference(kind, i, f"{key}[{j}]", x, y))
+                        diffs.append(Difference(kind, i, f"{name}[{k}]", x, y))
             elif not _within(ev, av, tol):
-                diffs.append(Difference(kind, i, key, ev, av))
+                diffs.append(Difference(kind, i, name, ev, av))
         if diffs:
             rep.differing_messages += 1
             if rep.first_differing is None:
@@ -217,7 +244,11 @@ def replay_run(run_dir: str | Path, pipeline_factory: Callable[[Config], Any] = 
     if frame_recs and start is None:
         warnings.append("no stored frame: only DISTANCE_SENSOR can be replayed (log.replay_frames off?)")
     skipped = sum(1 for r in frame_recs if start is None or r["n"] < start)
-    if start is not None and start > frame_recs[0]["n"]:
+    rotated = ((info.get("stats") or {}).get("chunks_removed", 0) or 0) > 0
+    if start is not None and start > frame_recs[0]["n"] and not rotated:
+        warnings.append(f"frames before #{start} were not stored (dropped by the recorder or unreadable): "
+                        f"replay starts at the oldest stored frame")
+    elif start is not None and start > frame_recs[0]["n"]:
         warnings.append(f"frames before #{start} were rotated out of the disk budget: replay starts at the "
                         f"oldest kept frame (t = {next(r['t_s'] for r in frame_recs if r['n'] == start):.3f} s); "
                         f"filters start cold there")
@@ -378,7 +409,7 @@ def check(result: ReplayResult, ignore: set[str], tolerance: dict[str, float]) -
 def format_report(result: ReplayResult, against: str, reports: list[KindReport]) -> str:
     L = [f"replay    {result.run_dir}: {result.frames_replayed} frames replayed"
          + (f" from #{result.start_frame}" if result.start_frame else "")
-         + (f", {result.frames_skipped} skipped (rotated out)" if result.frames_skipped else ""),
+         + (f", {result.frames_skipped} before it skipped" if result.frames_skipped else ""),
          f"against   {against}"]
     L += [f"WARNING   {w}" for w in result.warnings]
     for r in reports:
@@ -386,6 +417,13 @@ def format_report(result: ReplayResult, against: str, reports: list[KindReport])
         L.append(f"{r.kind:18s} expected {r.expected_count}, replayed {r.actual_count}: {status}")
         if r.expected_count != r.actual_count:
             L.append(f"  count differs by {r.actual_count - r.expected_count:+d}")
+        key = MATCH_KEYS.get(r.kind, "")
+        if r.missing:
+            L.append(f"  {len(r.missing)} expected messages not replayed: #{', #'.join(map(str, r.missing[:8]))}"
+                     + (" ..." if len(r.missing) > 8 else ""))
+        if r.extra:
+            L.append(f"  {len(r.extra)} replayed messages not expected (replayed #"
+                     f"{', #'.join(map(str, r.extra[:8]))}{' ...' if len(r.extra) > 8 else ''}; matched by {key})")
         if r.differing_messages:
             L.append(f"  {r.differing_messages} of {r.compared} messages differ; first at #{r.first_differing}; "
                      "fields: " + ", ".join(f"{k} ({v})" for k, v in sorted(r.fields.items())))

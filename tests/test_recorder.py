@@ -210,3 +210,30 @@ def test_run_json_is_valid_json_with_the_whole_config(tmp_path):
     data = json.loads((rec.path / "run.json").read_text())
     assert data["config"]["obstacle"]["layout"] == "px4"
     assert set(data["config"]) == {"link", "camera", "rangefinder", "enhancer", "fusion", "obstacle", "log"}
+
+
+def test_frames_stored_raw_when_behind_read_back_the_same(tmp_path):
+    from companion.recorder import _FrameStore
+    stats = {k: 0 for k in ("frames_stored", "frames_stored_raw", "frames_over_budget", "frame_files_removed",
+                            "chunks_removed")}
+    store = _FrameStore(tmp_path, 10 * MB, 0, stats)
+    rng = np.random.default_rng(5)
+    a, b = _depth(rng), _depth(rng)
+    store.add(0, {"depth_m": a}, 0.0, compress=True)
+    store.add(1, {"depth_m": b, "confidence": b / 20}, 0.1, compress=False)
+    store.close_chunk()
+    back = load_frame_arrays(tmp_path / "chunk-000000.npz")
+    assert np.array_equal(back[0]["depth_m"].view(np.uint32), a.view(np.uint32))
+    assert np.array_equal(back[1]["depth_m"].view(np.uint32), b.view(np.uint32))
+    assert np.array_equal(back[1]["confidence"].view(np.uint32), (b / 20).view(np.uint32))
+    assert stats["frames_stored"] == 2 and stats["frames_stored_raw"] == 1
+
+
+def test_a_new_camera_geometry_is_recorded_when_it_changes(tmp_path):
+    other = INTR.scaled(32, 24)
+    with RunRecorder.create(tmp_path, Config(), [], mode="cam") as rec:
+        for i, intr in enumerate((INTR, INTR, other, other)):
+            rec.input_frame(DepthFrame(0.1 * i, np.zeros((intr.height, intr.width), np.float32), intr), now_s=0.1 * i)
+    frames = [r for r in read_jsonl(rec.path / "pipeline.jsonl")[0] if r["k"] == "frame"]
+    assert ["intrinsics" in r for r in frames] == [True, False, True, False]
+    assert frames[2]["intrinsics"]["width"] == 32

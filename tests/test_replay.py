@@ -198,3 +198,55 @@ def test_checked_in_run_still_gives_its_blessed_messages():
     bad = [r for r in reports if not r.ok]
     assert not bad, "\n".join(f"{r.kind}: {r.differing_messages} differ, first #{r.first_differing}: "
                               f"{r.differences[:3]}" for r in bad)
+
+
+def test_a_lost_frame_is_one_missing_message_not_a_shifted_run(recorded, tmp_path, capsys):
+    import zipfile
+    run = _copy(recorded, tmp_path)
+    (chunk,) = (run / "frames").glob("chunk-*.npz")
+    kept = tmp_path / "kept.npz"
+    with zipfile.ZipFile(chunk) as src, zipfile.ZipFile(kept, "w") as dst:
+        for item in src.infolist():
+            if not item.filename.startswith("5_"):
+                dst.writestr(item, src.read(item))
+    kept.replace(chunk)
+    result = replay_run(run)
+    assert result.holes == [5] and any("#5" in w for w in result.warnings)
+    frame5 = next(r for r in read_jsonl(run / "pipeline.jsonl")[0] if r["k"] == "frame" and r["n"] == 5)
+    lost = next(i for i, m in enumerate(result.recorded["OBSTACLE_DISTANCE"])
+                if m["time_usec"] == int(round(frame5["t_s"] * 1e6)))
+    _against, (obst, dist) = check(result, set(), {})
+    assert obst.missing == [lost] and obst.extra == [] and obst.compared == obst.expected_count - 1
+    assert dist.ok
+    assert main(["replay", str(run), "--no-log"]) == 1
+    assert f"1 expected messages not replayed: #{lost}" in capsys.readouterr().out
+
+
+def test_messages_are_paired_by_timestamp_when_unique():
+    exp = [{"time_usec": t, "v": t} for t in (1, 2, 3, 4)]
+    act = [{"time_usec": t, "v": t} for t in (1, 3, 4, 5)]
+    rep = compare_messages("OBSTACLE_DISTANCE", exp, act, set(), {})
+    assert rep.missing == [1] and rep.extra == [3] and rep.differing_messages == 0 and not rep.ok
+    # Ignoring the key falls back to order: then everything after the gap differs.
+    rep = compare_messages("OBSTACLE_DISTANCE", exp, act, {"time_usec"}, {})
+    assert rep.missing == [] and rep.first_differing == 1 and rep.differing_messages == 3
+
+
+def test_a_companion_sitl_run_replays_identically(tmp_path):
+    """The whole chain: the real daemon, link and fake autopilot record a run; replay matches it.
+
+    A stateful enhancer (temporal) makes any lost or reordered frame visible.
+    """
+    import subprocess
+    import sys
+    runs = tmp_path / "runs"
+    subprocess.run([sys.executable, "-m", "companion", "sitl", "--duration", "1.5", "--quiet", "--enhancer",
+                    "temporal", "--set", f'log.dir="{runs}"'], check=True, timeout=120, capture_output=True)
+    (run,) = runs.iterdir()
+    info = json.loads((run / "run.json").read_text())
+    assert info["mode"] == "sitl" and info["stats"]["frames_dropped"] == 0 and info["stats"]["write_errors"] == 0
+    result = replay_run(run)
+    assert result.frames_replayed > 10 and result.holes == []
+    _against, reports = check(result, set(), {})
+    assert all(r.ok for r in reports), [(r.kind, r.missing, r.extra, r.differences[:3]) for r in reports]
+    assert len(result.outputs["DISTANCE_SENSOR"]) > 20
