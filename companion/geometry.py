@@ -215,7 +215,7 @@ def resolve_layout_kind(configured: str, autopilot: str | None) -> str:
 class _Tables:
     base: np.ndarray       # int32 HxW: (row + 1) * nbins - min_cm; rows 0 and 73 lie outside
     k100: np.ndarray       # float32 HxW: horizontal cm per metre of Z
-    r_limit: np.ndarray    # float32 HxW: largest range (cm) still in the band; inf if free-capable
+    r_band: np.ndarray     # float32 HxW: largest range (cm) at which the ray is still in the band
     nbins: int             # bins per row: min..max cm, then max + 1 (free)
 
 
@@ -240,7 +240,7 @@ class _Workspace:
     def new_tables_arrays(self):
         if self.spare:
             t = self.spare.pop()
-            return t.base, t.k100, t.r_limit
+            return t.base, t.k100, t.r_band
         return (np.empty(self.shape, np.int32), np.empty(self.shape, np.float32),
                 np.empty(self.shape, np.float32))
 
@@ -257,11 +257,6 @@ def clear_cache() -> None:
     with _LOCK:
         _CACHE.clear()
         _WORK.clear()
-
-
-def _below(x: float) -> float:
-    """The largest float32 below ``x``."""
-    return float(np.nextafter(np.float32(x), np.float32(-np.inf)))
 
 
 def _outer(row_coef: np.ndarray, col_coef: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -281,7 +276,7 @@ def _tables(w: _Workspace, intr: Intrinsics, mount: Mount, roll_rad: float, pitc
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
-    base, k100, r_limit = w.new_tables_arrays()
+    base, k100, r_band = w.new_tables_arrays()
     # Rotate the levelled frame so the layout's middle is straight ahead: atan2 in
     # (-180, 180] then needs no wrap-around, and f = bearing / increment + 36 is the
     # fractional element index (inside the layout iff 0 <= f < 72).
@@ -299,11 +294,11 @@ def _tables(w: _Workspace, intr: Intrinsics, mount: Mount, roll_rad: float, pitc
     if layout.kind == "px4":  # full circle: a bearing exactly 180 degrees from mid is element 0
         cv2.compare(f, float(layout.count), cv2.CMP_GE, dst=w.u8)
         f = cv2.subtract(f, float(layout.count), dst=f, mask=w.u8)
-    np.floor(f, out=f)
-    np.clip(f, -1.0, float(COUNT), out=f)             # -1 and 72: outside, left and right
+    np.clip(f, -0.5, COUNT + 0.5, out=f)
+    np.floor(f, out=f)                                 # rows -1 and 72: outside, left and right
     nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
-    f = cv2.addWeighted(f, float(nbins), f, 0.0, float(nbins - cfg.min_distance_cm), dst=f)
-    np.copyto(base, f, casting="unsafe")               # whole numbers: exact
+    base = cv2.addWeighted(f, float(nbins), f, 0.0, float(nbins - cfg.min_distance_cm), dst=base,
+                           dtype=cv2.CV_32S)           # whole numbers: exact
     # The band as a range limit along each ray: height h = Z * up and range r = Z * k,
     # so low <= h <= high  <=>  r <= k / s with s = max(up / high, up / low) >= 0
     # (the band holds 0). up / high and up / low are outer sums themselves.
@@ -312,13 +307,8 @@ def _tables(w: _Workspace, intr: Intrinsics, mount: Mount, roll_rad: float, pitc
         u_hi = _outer(-m[2, 2] * inv_hi * b, -(m[2, 0] + m[2, 1] * a) * inv_hi, w.fa)
         u_lo = _outer(-m[2, 2] * inv_lo * b, -(m[2, 0] + m[2, 1] * a) * inv_lo, w.fb)
         s = np.fmax(u_hi, u_lo, out=w.fa)
-        r_band = np.divide(k100, s, out=w.fb)          # s = 0: a level ray, no limit
-    # A ray still in the band at max + 1 can prove free space: lift its limit to inf
-    # so points beyond max (and +inf) are taken, as max + 1. Shortening such a ray's
-    # depth then always gives an obstacle, never nothing (monotone by construction).
-    cv2.threshold(r_band, _below(cfg.max_distance_cm + 1), math.inf, cv2.THRESH_BINARY, dst=w.fc)
-    r_limit = cv2.max(r_band, w.fc, dst=r_limit)
-    tables = _Tables(base, k100, r_limit, nbins)
+        np.divide(k100, s, out=r_band)                 # s = 0: a level ray, no limit
+    tables = _Tables(base, k100, r_band, nbins)
     _CACHE[key] = tables
     if len(_CACHE) > _CACHE_SIZE:
         _, old = _CACHE.popitem(last=False)
@@ -374,14 +364,20 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
         # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails every
         # comparison, so invalid pixels drop out without a separate mask.
         r_cm = cv2.multiply(z, t.k100, dst=w.fd)                 # horizontal range, cm
-        take = cv2.inRange(r_cm, w.r_floor, t.r_limit, dst=w.take)  # in band (or free), Z > 0
-        take = cv2.bitwise_or(take, cv2.compare(z, -math.inf, cv2.CMP_EQ, dst=w.u8), dst=take)  # too close
+        # Ranges beyond max (and +inf) become max + 1 first: such a point is taken (as
+        # free evidence) exactly when its ray is still in the band at max + 1, so a ray
+        # that can prove free space turns into an obstacle, never into nothing, when
+        # its depth shortens (monotone by construction).
+        np.minimum(r_cm, np.float32(hi_cm + 1), out=r_cm)
+        take = cv2.inRange(r_cm, w.r_floor, t.r_band, dst=w.take)   # 0 < r <= band limit
+        too_close = cv2.compare(z, -math.inf, cv2.CMP_EQ, dst=w.u8)  # -inf, at the pixel's bearing
+        take = cv2.bitwise_or(take, too_close, dst=take)
         if exclude_mask is not None:
-            take = cv2.bitwise_and(take, cv2.compare(exclude_mask.view(np.uint8), 0, cv2.CMP_EQ, dst=w.u8),
-                               dst=take)
+            keep = cv2.compare(exclude_mask.view(np.uint8), 0, cv2.CMP_EQ, dst=w.u8)
+            take = cv2.bitwise_and(take, keep, dst=take)
         # Truncation is floor here (all positive): whole cm, rounded toward the vehicle;
         # too close (-inf) -> min; beyond max (and +inf) -> max + 1 = free.
-        np.clip(r_cm, lo_cm, hi_cm + 1, out=r_cm)
+        np.maximum(r_cm, np.float32(lo_cm), out=r_cm)
         with np.errstate(invalid="ignore"):                      # NaN casts to garbage; never taken
             np.copyto(w.cm, r_cm, casting="unsafe")
         w.keys.fill(0)                                           # row 0, outside: never counted
