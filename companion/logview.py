@@ -176,8 +176,10 @@ def read_tlog(path: str | Path, strict: bool = False) -> Tlog:
                np.asarray(sysids, dtype=np.int64), np.asarray(compids, dtype=np.int64), kept,
                readable, corrupt, regions, truncated, unknown)
     if not times:
+        hint = (" (a DataFlash .bin/.log from the autopilot's SD card is another format: open it with "
+                "mavlogdump.py or a ground station)" if path.suffix.lower() in (".bin", ".log") else "")
         raise LogError(f"'{path}' is not a MAVLink telemetry log (.tlog): no valid record in "
-                       f"{n_total} bytes")
+                       f"{n_total} bytes{hint}")
     share = readable / n_total
     if corrupt and share < MIN_READABLE_SHARE:
         raise LogError(f"'{path}' is corrupt: only {readable} of {n_total} bytes ({share:.0%}) are valid "
