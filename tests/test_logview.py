@@ -239,3 +239,26 @@ def test_run_folder_adds_events_health_latency_and_heartbeat_losses(tmp_path):
     assert s["obstacle_sectors"][35]["min_cm"] == 500 - 199
     text = format_summary(s)
     assert "capture -> send" in text and "Event 'timings'" in text and "until end of log" in text
+
+
+def test_a_crashed_run_folder_is_summarised_with_warnings(tmp_path):
+    us = mavlink2.MAVLink(None, srcSystem=1, srcComponent=196)
+    with RunRecorder.create(tmp_path, Config(), [], mode="crash") as rec:
+        for k in range(10):
+            rec.tap("out", _pack(mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), us),
+                    rec.started_unix_s + k)
+        rec.event("health", 100.0, system_status=4)
+    # What a power cut leaves: a torn last line, a tlog cut mid-record, no stop time.
+    with open(rec.path / "events.jsonl", "a") as f:
+        f.write('{"kind": "health", "t_s": 10')
+    tlog = rec.path / "mavlink.tlog"
+    tlog.write_bytes(tlog.read_bytes()[:-7])
+    info = json.loads((rec.path / "run.json").read_text())
+    del info["stopped_utc"]
+    (rec.path / "run.json").write_text(json.dumps(info))
+    log, run_dir = load(rec.path)
+    s = summarize(log, run_dir)
+    text = " | ".join(s["warnings"])
+    assert "truncated" in text and "events.jsonl: 1 unreadable lines" in text and "did not end cleanly" in text
+    assert s["messages"][0]["count"] == 9
+    assert [h["system_status"] for h in s["health"] if h["source"] == "events"] == [4]
