@@ -117,7 +117,8 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class ObstacleConfig:
-    layout: str = setting("auto", "OBSTACLE_DISTANCE layout: fov (ArduPilot), px4, or auto from heartbeat",
+    layout: str = setting("auto", "OBSTACLE_DISTANCE layout: fov (ArduPilot), px4, or auto from heartbeat; "
+                          "fov is refused once a PX4 heartbeat is heard",
                           choices=("auto", "fov", "px4"))
     min_distance_cm: int = setting(30, "min_distance sent; closer returns are clamped to it", lo=1, hi=1000)
     max_distance_cm: int = setting(2000, "max_distance sent; free sectors are sent as max + 1",

@@ -106,6 +106,9 @@ class Daemon:
         self._latest_range: RangeSample | None = None
         self._threads: list[threading.Thread] = []
         self._send_lock = threading.Lock()
+        # on_frame and on_tick share the core's state; one lock keeps them (and the order the
+        # recorder sees them in, which replay reproduces) serial. on_range has state of its own.
+        self._core_lock = threading.Lock()
         self._health = None
         self.notifier = notifier or SystemdNotifier(None)
 
@@ -118,17 +121,15 @@ class Daemon:
         self.stats.errors[where] += 1
         self._event("error", stage=where, error=f"{type(exc).__name__}: {exc}")
 
-    def _send(self, name: str, kwargs: dict) -> None:
-        with self._send_lock:
-            self.link.send(name, **kwargs)
+    def _send(self, name: str, kwargs: dict) -> bool:
+        """Send one message; False when the link could not (no autopilot yet, port down)."""
         if self.recorder is not None:
             self.recorder.output(name, self.clock(), kwargs)
+        with self._send_lock:
+            return bool(self.link.send(name, **kwargs))
 
     def _attitude_at(self, t_s: float) -> Attitude | None:
-        att = self.link.attitude_at(t_s)
-        if att is not None and self.recorder is not None:
-            self.recorder.input_attitude(att)
-        return att
+        return self.link.attitude_at(t_s)
 
     def _supervise(self, name: str, body, backoff_s=(0.1, 0.2, 0.5, 1.0, 2.0)):
         """Run ``body`` until stopped; on an exception count it, back off and run it again."""
@@ -167,14 +168,15 @@ class Daemon:
             frame: DepthFrame | None = self._mailbox.get(0.1)
             if frame is None:
                 continue
-            self.pipeline.set_autopilot(self.link.status().autopilot)
-            if self.recorder is not None:
-                self.recorder.input_frame(frame)
+            autopilot = self.link.status().autopilot
+            self.pipeline.set_autopilot(autopilot)
             attitude = self._attitude_at(frame.t_s)
             rng = self._latest_range
-            if rng is not None and self.recorder is not None:
-                self.recorder.input_range(rng)
-            result = self.pipeline.on_frame(frame, attitude, rng, self.clock())
+            with self._core_lock:
+                now_s = self.clock()
+                if self.recorder is not None:   # exactly the arguments of the call, for replay
+                    self.recorder.input_frame(frame, attitude, rng, now_s, autopilot)
+                result = self.pipeline.on_frame(frame, attitude, rng, now_s)
             self.stats.frames += 1
             if result.refused:
                 self.stats.frames_refused += 1
@@ -183,8 +185,8 @@ class Daemon:
             self.stats.stage_ms = result.timings_ms
             self.stats.last_fusion, self.stats.last_scale = result.fusion_state, result.scale
             if result.obstacle is not None:
-                self._send("OBSTACLE_DISTANCE", result.obstacle)
-                self.stats.obstacle_sent += 1
+                if self._send("OBSTACLE_DISTANCE", result.obstacle):
+                    self.stats.obstacle_sent += 1
                 self.stats.latencies_ms.append((self.clock() - frame.t_s) * 1e3)
                 d = result.distances_cm
                 seen = d[d <= self.cfg.obstacle.max_distance_cm]
@@ -203,10 +205,13 @@ class Daemon:
                 if not sample.valid:
                     self.stats.range_invalid += 1
                 boot_ms = int((sample.t_s - self.boot_s) * 1000) + 1
-                kwargs = self.pipeline.on_range(sample, self.clock(), boot_ms)
+                now_s = self.clock()
+                if self.recorder is not None:
+                    self.recorder.input_range(sample, now_s, boot_ms)
+                kwargs = self.pipeline.on_range(sample, now_s, boot_ms)
                 if kwargs is not None:
-                    self._send("DISTANCE_SENSOR", kwargs)
-                    self.stats.range_sent += 1
+                    if self._send("DISTANCE_SENSOR", kwargs):
+                        self.stats.range_sent += 1
         finally:
             try:
                 src.close()
@@ -214,11 +219,14 @@ class Daemon:
                 self._error("range-close", exc)
 
     def _watchdog_once(self) -> None:
-        now = self.clock()
-        unknown = self.pipeline.on_tick(now)
+        with self._core_lock:
+            now = self.clock()
+            if self.recorder is not None:
+                self.recorder.input_tick(now)
+            unknown = self.pipeline.on_tick(now)
         if unknown is not None:
-            self._send("OBSTACLE_DISTANCE", unknown)
-            self.stats.unknown_sent += 1
+            if self._send("OBSTACLE_DISTANCE", unknown):
+                self.stats.unknown_sent += 1
             self._event("stale", age_s=None)
         # The systemd watchdog is fed only while every stage thread is alive.
         if all(t.is_alive() for t in self._threads):

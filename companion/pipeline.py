@@ -86,7 +86,8 @@ class Pipeline:
         self._layout_cache: dict = {}
         self._last_frame_t_s: float | None = None
         self._last_sent_t_s: float | None = None     # capture time of the last frame sent
-        self._last_send_now_s: float | None = None   # companion time of the last send
+        self._send_tokens = 2.0                      # rate cap: a token bucket of depth 2
+        self._tokens_at_s: float | None = None
         self._stale_announced = False
         self._last_range_t_s: float | None = None
         self.frames_in = 0
@@ -99,10 +100,15 @@ class Pipeline:
 
     @property
     def layout_kind(self) -> str:
-        kind = self.cfg.obstacle.layout
-        if kind == "auto":
-            return "px4" if self._autopilot == "px4" else "fov"
-        return kind
+        """'px4' for PX4 whatever the configuration says: PX4 misreads elements narrower than
+        5 degrees in BODY_FRD (it reads past the array), so 'fov' is refused once PX4 is heard."""
+        if self._autopilot == "px4":
+            return "px4"
+        return "fov" if self.cfg.obstacle.layout == "auto" else self.cfg.obstacle.layout
+
+    @property
+    def layout_overridden(self) -> bool:
+        return self._autopilot == "px4" and self.cfg.obstacle.layout == "fov"
 
     def layout_for(self, frame: DepthFrame) -> "geometry.SectorLayout":
         key = (self.layout_kind, frame.intrinsics, frame.mount)
@@ -150,17 +156,27 @@ class Pipeline:
 
         obstacle = None
         age_s = now_s - frame.t_s
-        min_period_s = 1.0 / self.cfg.obstacle.rate_cap_hz
         if age_s > self.cfg.obstacle.stale_after_s:
             pass  # too old already: never sent as fresh; the watchdog handles staleness
-        elif self._last_send_now_s is None or now_s - self._last_send_now_s >= min_period_s * 0.999:
+        elif self._take_send_token(now_s):
             obstacle = messages.obstacle_distance_kwargs(distances, layout, self.cfg.obstacle,
                                                          int(round(frame.t_s * 1e6)))
             self._last_sent_t_s = frame.t_s
-            self._last_send_now_s = now_s
             self._stale_announced = False
         timings["encode"] = (time.perf_counter() - t3) * 1e3
         return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings)
+
+    def _take_send_token(self, now_s: float) -> bool:
+        """Rate cap at obstacle.rate_cap_hz. A bucket two tokens deep absorbs camera jitter
+        (a 30 fps camera under a 30 Hz cap sends every frame) while the average stays capped."""
+        rate = self.cfg.obstacle.rate_cap_hz
+        if self._tokens_at_s is not None:
+            self._send_tokens = min(2.0, self._send_tokens + (now_s - self._tokens_at_s) * rate)
+        self._tokens_at_s = now_s
+        if self._send_tokens >= 1.0:
+            self._send_tokens -= 1.0
+            return True
+        return False
 
     def on_tick(self, now_s: float) -> dict | None:
         """Staleness watchdog: the all-unknown message to send once when depth goes stale."""

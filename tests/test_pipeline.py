@@ -1,0 +1,94 @@
+"""The pure core: time passed in, no I/O."""
+
+import numpy as np
+import pytest
+
+from companion.config import load_config
+from companion.frame import DepthFrame, RangeSample
+from companion.pipeline import MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_STANDBY, Pipeline
+from sitl.simple_world import ZED_640x360, SimpleWorld
+
+UINT16_MAX = 65535
+WORLD = SimpleWorld()
+
+
+def frame(t_s, seq=1, depth=None):
+    d = WORLD.camera_depth_m(t_s, seq) if depth is None else depth
+    return DepthFrame(t_s=t_s, depth_m=d, intrinsics=ZED_640x360, seq=seq)
+
+
+@pytest.fixture
+def core():
+    return Pipeline(load_config(None, {"enhancer.name": "none"}))
+
+
+def test_a_jittery_30fps_camera_under_a_30hz_cap_sends_every_frame(core):
+    rng = np.random.default_rng(1)
+    t = 10.0
+    sent = 0
+    for i in range(90):
+        t += 1 / 30 + rng.uniform(-0.004, 0.004)
+        r = core.on_frame(frame(t, i), None, None, now_s=t + 0.005)
+        sent += r.obstacle is not None
+    assert sent == 90
+
+
+def test_the_cap_holds_the_average_rate():
+    core = Pipeline(load_config(None, {"obstacle.rate_cap_hz": 10.0}))
+    sent = sum(core.on_frame(frame(1 + i / 100, i), None, None, 1 + i / 100).obstacle is not None
+               for i in range(300))
+    assert 29 <= sent <= 32        # 3 s at 10 Hz (+ the bucket's depth)
+
+
+def test_refused_frames_never_produce_a_message(core):
+    good = frame(5.0)
+    assert core.on_frame(good, None, None, 5.01).obstacle is not None
+    same_time = core.on_frame(frame(5.0, 2), None, None, 5.02)
+    assert same_time.obstacle is None and "does not advance" in same_time.refused
+    wrong_dtype = core.on_frame(frame(5.1, 3, good.depth_m.astype(np.float64)), None, None, 5.11)
+    assert "float32" in wrong_dtype.refused
+    wrong_shape = core.on_frame(frame(5.2, 4, good.depth_m[:100]), None, None, 5.21)
+    assert "shape" in wrong_shape.refused
+    assert core.frames_refused == 3
+
+
+def test_a_frame_already_stale_when_processed_is_not_sent(core):
+    r = core.on_frame(frame(1.0), None, None, now_s=1.0 + 0.25)
+    assert r.obstacle is None and r.distances_cm is not None
+
+
+def test_staleness_one_unknown_then_silence_and_health(core):
+    assert core.system_status(0.0) == MAV_STATE_STANDBY
+    core.on_frame(frame(1.0), None, None, 1.01)
+    assert core.system_status(1.1) == MAV_STATE_ACTIVE
+    assert core.on_tick(1.1) is None
+    unknown = core.on_tick(1.25)
+    assert unknown is not None and set(unknown["distances"]) == {UINT16_MAX}
+    assert unknown["time_usec"] == 1_250_000
+    assert core.on_tick(1.3) is None and core.on_tick(5.0) is None       # then silence
+    assert core.system_status(1.3) == MAV_STATE_CRITICAL
+    core.on_frame(frame(6.0, 2), None, None, 6.01)                        # fresh depth again
+    assert core.system_status(6.02) == MAV_STATE_ACTIVE
+    assert core.on_tick(6.3) is not None                                  # and it can go stale again
+
+
+def test_range_path(core):
+    down = RangeSample(t_s=2.0, range_cm=120, min_cm=5, max_cm=4000, orientation=25)
+    kw = core.on_range(down, 2.0, time_boot_ms=2000)
+    assert kw["current_distance"] == 120 and kw["orientation"] == 25 and kw["time_boot_ms"] == 2000
+    assert core.on_range(down, 2.01, time_boot_ms=2010) is None            # the same sample is not news
+    forward = RangeSample(t_s=2.1, range_cm=300, min_cm=5, max_cm=4000, orientation=0)
+    assert core.on_range(forward, 2.1, time_boot_ms=2100) is None          # never into the proximity instance
+
+
+def test_layout_follows_the_autopilot_unless_configured():
+    auto = Pipeline(load_config(None))
+    assert auto.layout_kind == "fov"
+    auto.set_autopilot("px4")
+    assert auto.layout_kind == "px4"
+    pinned = Pipeline(load_config(None, {"obstacle.layout": "px4"}))
+    assert pinned.layout_kind == "px4"
+    unsafe = Pipeline(load_config(None, {"obstacle.layout": "fov"}))
+    assert unsafe.layout_kind == "fov"
+    unsafe.set_autopilot("px4")          # PX4 would read past narrow elements: refused
+    assert unsafe.layout_kind == "px4" and unsafe.layout_overridden
