@@ -25,6 +25,17 @@ faults for robustness tests: ``faults['deny_intervals']``,
 ``faults['no_timesync_reply']``, ``faults['drop_tx_fraction']``,
 ``faults['garbage_every_s']``, ``inject_garbage(n)``.
 
+Closed loop: given a ``mission`` (a list of ``Leg(duration_s, vx_fwd_mps,
+vy_right_mps, yaw_rate_dps)``) the fake flies a point-mass vehicle at its loop
+rate (from start, or from ``start_mission()`` with ``mission_autostart=False``):
+each leg's velocity goes through the model's ``limit_velocity`` (ArduPilot
+simple avoidance / PX4 collision prevention) and a ``accel_max_mps2`` limit;
+position and yaw are integrated in NED. Roll and pitch follow the acceleration
+(unless an ``attitude`` profile is given) and LOCAL_POSITION_NED reports the
+state when asked for. With ``clearance`` (NED position -> metres to the nearest
+obstacle) the run has an outcome: ``flight()`` gives minimum clearance,
+collided, stopped. ``pose()`` is what a simulated camera renders from.
+
 Identity is judged only from 1 s after the first heartbeat was sent (the
 companion cannot know the sysid before it hears one) and from
 ``sysid_grace_s`` after ``set_sysid``. The heartbeat-rate window restarts
@@ -44,6 +55,7 @@ import random
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from companion.errors import CompanionError, LinkError
@@ -51,7 +63,7 @@ from companion.link import mavlink2, new_mav, open_transport, parse_url
 
 from .autopilot_model import ProximityModel, violation_code
 
-__all__ = ["FakeAutopilot", "level", "sine_pitch", "constant", "main"]
+__all__ = ["FakeAutopilot", "Leg", "level", "sine_pitch", "constant", "main"]
 
 AUTOPILOT_CODES = {"ardupilot": mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, "px4": mavlink2.MAV_AUTOPILOT_PX4}
 _STREAMABLE = {mavlink2.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE", mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: "SYSTEM_TIME",
@@ -59,6 +71,19 @@ _STREAMABLE = {mavlink2.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE", mavlink2.MAVLINK_MS
 _DEFAULT_STREAM_HZ = 4.0   # what interval 0 ("the default rate") means here
 # A vehicle set up per docs/autopilot-setup.md: collision prevention on for PX4.
 CONFIGURED_PARAMS = {"ardupilot": {}, "px4": {"CP_DIST": 2.0}}
+
+
+GRAVITY_MPS2 = 9.80665
+
+
+@dataclass(frozen=True)
+class Leg:
+    """One leg of a scripted mission: body-frame velocity asked for during ``duration_s``."""
+
+    duration_s: float
+    vx_fwd_mps: float
+    vy_right_mps: float = 0.0
+    yaw_rate_dps: float = 0.0
 
 
 # -- attitude profiles: t_s -> (roll, pitch, yaw) radians -------------------------
@@ -82,7 +107,10 @@ class FakeAutopilot:
                  clock: Callable[[], float] = time.monotonic, params: dict | None = None,
                  rangefinder: Callable[[float], int | None] | None = None, rangefinder_hz: float = 20.0,
                  position: Callable[[float], tuple] | None = None, echo_hz: float = 2.0,
-                 sysid_grace_s: float = 5.0, record_max: int = 200_000, seed: int = 0):
+                 sysid_grace_s: float = 5.0, record_max: int = 200_000, seed: int = 0,
+                 mission: list[Leg] | None = None, start_ned: tuple[float, float, float] = (0.0, 0.0, -1.5),
+                 start_yaw_rad: float = 0.0, clearance: Callable[[tuple[float, float, float]], float] | None = None,
+                 vehicle_radius_m: float = 0.3, accel_max_mps2: float = 3.0, mission_autostart: bool = True):
         parse_url(url)
         if flavour not in AUTOPILOT_CODES:
             raise CompanionError(f"autopilot flavour '{flavour}': must be ardupilot or px4")
@@ -93,7 +121,20 @@ class FakeAutopilot:
         merged["SYSID_THISMAV" if flavour == "ardupilot" else "MAV_SYS_ID"] = self._sysid
         self.model = ProximityModel(flavour, merged)
         self.model.judge["sysid_judged_from_s"] = math.inf   # until our first heartbeat
-        self._attitude = attitude or level()
+        self._mission = list(mission or [])
+        self._attitude = attitude or (self._flight_attitude if self._mission else level())
+        self._pos = list(start_ned)
+        self._vel_ned = [0.0, 0.0]
+        self._acc_ned = (0.0, 0.0)
+        self._yaw = float(start_yaw_rad)
+        self._clearance_fn = clearance
+        self._radius_m = vehicle_radius_m
+        self._accel_max = accel_max_mps2
+        self._fly_t: float | None = None
+        self._mission_t0: float | None = None
+        self._mission_armed = mission_autostart
+        self._min_clearance = math.inf
+        self._collided = False
         self._rangefinder, self._rangefinder_hz = rangefinder, rangefinder_hz
         self._position = position
         self._echo_hz = echo_hz if flavour == "ardupilot" else 0.0
@@ -228,7 +269,7 @@ class FakeAutopilot:
                 # a rate needs a span to mean anything (two requests sent back to back are not 5 kHz)
                 msgs[mtype] = {"count": n, "rate_hz": round((n - 1) / span, 2) if n > 2 and span >= 0.5 else None}
             hb = msgs.get("HEARTBEAT", {"count": 0, "rate_hz": None})
-            return {
+            out = {
                 "url": self.url, "flavour": self.flavour, "sysid": self._sysid,
                 "duration_s": round(now - (self._start_s if self._start_s is not None else now), 2),
                 "messages": msgs,
@@ -245,6 +286,77 @@ class FakeAutopilot:
                 "rx_errors": self.rx_errors, "tx_errors": self.tx_errors,
                 "proximity": self.model.view(now),
             }
+        if self._mission:
+            out["flight"] = self.flight()
+        return out
+
+    def pose(self) -> dict:
+        """The flown vehicle now: NED position (m), NED velocity (m/s), yaw (rad)."""
+        with self._lock:
+            return {"t_s": self._clock(), "pos_ned": tuple(self._pos), "vel_ned": tuple(self._vel_ned),
+                    "yaw_rad": self._yaw}
+
+    def flight(self) -> dict:
+        """The outcome of the mission so far."""
+        with self._lock:
+            speed = math.hypot(*self._vel_ned)
+            done = (self._mission_t0 is not None and
+                    self._clock() - self._mission_t0 >= sum(leg.duration_s for leg in self._mission))
+            return {"pos_ned": tuple(self._pos), "speed_mps": speed,
+                    "min_clearance_m": None if math.isinf(self._min_clearance) else self._min_clearance,
+                    # ArduPilot's sqrt controller creeps up to the margin: under 0.2 m/s counts as stopped
+                    "collided": self._collided, "stopped": speed < 0.2, "mission_done": done}
+
+    def _flight_attitude(self, t_s: float) -> tuple[float, float, float]:
+        # a multicopter tilts into its acceleration: pitch down to speed up forward
+        ax, ay = self._acc_ned
+        c, s_ = math.cos(self._yaw), math.sin(self._yaw)
+        a_fwd, a_right = c * ax + s_ * ay, -s_ * ax + c * ay
+        return (math.atan2(a_right, GRAVITY_MPS2), -math.atan2(a_fwd, GRAVITY_MPS2), self._yaw)
+
+    def start_mission(self) -> None:
+        """Begin flying the mission now (when built with ``mission_autostart=False``)."""
+        with self._lock:
+            self._mission_armed = True
+
+    def _fly(self, now: float) -> None:
+        """Advance the point-mass vehicle to ``now`` (called with the lock held)."""
+        if not self._mission_armed:
+            return
+        if self._fly_t is None:
+            self._fly_t = self._mission_t0 = now
+            return
+        dt = now - self._fly_t
+        self._fly_t = now
+        if dt <= 0 or self._collided:
+            return
+        t_m, leg = now - self._mission_t0, None
+        for candidate in self._mission:
+            if t_m < candidate.duration_s:
+                leg = candidate
+                break
+            t_m -= candidate.duration_s
+        want = (leg.vx_fwd_mps, leg.vy_right_mps) if leg is not None else (0.0, 0.0)
+        c, s_ = math.cos(self._yaw), math.sin(self._yaw)
+        cur_body = (c * self._vel_ned[0] + s_ * self._vel_ned[1], -s_ * self._vel_ned[0] + c * self._vel_ned[1])
+        self.model.vehicle_yaw_rad = self._yaw
+        bx, by = self.model.limit_velocity(want[0], want[1], now, current_mps=cur_body)
+        target = (c * bx - s_ * by, s_ * bx + c * by)
+        dvx, dvy = target[0] - self._vel_ned[0], target[1] - self._vel_ned[1]
+        dv = math.hypot(dvx, dvy)
+        k = min(1.0, self._accel_max * dt / dv) if dv > 0 else 0.0
+        self._acc_ned = (dvx * k / dt, dvy * k / dt)
+        self._vel_ned = [self._vel_ned[0] + dvx * k, self._vel_ned[1] + dvy * k]
+        self._pos[0] += self._vel_ned[0] * dt
+        self._pos[1] += self._vel_ned[1] * dt
+        if leg is not None:
+            self._yaw = math.remainder(self._yaw + math.radians(leg.yaw_rate_dps) * dt, 2 * math.pi)
+        if self._clearance_fn is not None:
+            clear = float(self._clearance_fn(tuple(self._pos)))
+            self._min_clearance = min(self._min_clearance, clear)
+            if clear < self._radius_m:
+                self._collided = True
+                self._vel_ned = [0.0, 0.0]
 
     # -- the loop ------------------------------------------------------------------
     def _loop(self) -> None:
@@ -256,6 +368,9 @@ class FakeAutopilot:
                 if not quiet and self._restart_judging_at is not None and now >= self._restart_judging_at:
                     self.model.restart_judging(now)
                     self._restart_judging_at = None
+            if self._mission:
+                with self._lock:
+                    self._fly(now)
             if not quiet:
                 try:
                     self._periodic(now)
@@ -317,8 +432,9 @@ class FakeAutopilot:
                            pitchspeed=(p2 - p) / 0.01, yawspeed=math.remainder(y2 - y, 2 * math.pi) / 0.01)
             elif mid == mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME:
                 self._send("system_time", time_unix_usec=int(time.time() * 1e6), time_boot_ms=boot_ms)
-            elif mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self._position is not None:
-                x, y_, z, vx, vy, vz = self._position(t_rel)
+            elif mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+                x, y_, z, vx, vy, vz = (self._position(t_rel) if self._position is not None else
+                                        (*self._pos, *self._vel_ned, 0.0))
                 self._send("local_position_ned", time_boot_ms=boot_ms, x=x, y=y_, z=z, vx=vx, vy=vy, vz=vz)
         if self._rangefinder is not None and self._due("DISTANCE_SENSOR", 1.0 / self._rangefinder_hz, now):
             cm = self._rangefinder(t_rel)
@@ -382,7 +498,8 @@ class FakeAutopilot:
         mid, interval_us = int(msg.param1), float(msg.param2)
         if self.faults.get("deny_intervals"):
             result = mavlink2.MAV_RESULT_DENIED
-        elif mid not in _STREAMABLE or (mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED and self._position is None):
+        elif mid not in _STREAMABLE or (mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+                                        and self._position is None and not self._mission):
             result = mavlink2.MAV_RESULT_UNSUPPORTED
         else:
             result = mavlink2.MAV_RESULT_ACCEPTED

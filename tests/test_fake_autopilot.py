@@ -16,7 +16,7 @@ import pytest
 
 from companion.config import LinkConfig
 from companion.link import MavlinkLink
-from sitl.fake_autopilot import FakeAutopilot, constant
+from sitl.fake_autopilot import FakeAutopilot, Leg, constant
 
 UNSEEN, LO, HI = 65535, 30, 2000
 FOV_INC = 87.0 / 72
@@ -270,3 +270,51 @@ def test_link_listening_and_autopilot_speaking_first():
     finally:
         fake.stop()
         link.close()
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_closed_loop_flight_stops_at_the_margin(flavour):
+    """The fake flies at a wall at 2 m/s; a perfect 'companion' reports the wall through the
+    real link; the autopilot's avoidance must stop the vehicle near the 2 m margin."""
+    wall_x_m = 4.5
+    port = free_udp_port()
+    fake = FakeAutopilot(f"udpin:127.0.0.1:{port}", flavour=flavour, mission=[Leg(4.0, 2.0)],
+                         clearance=lambda ned: wall_x_m - ned[0], mission_autostart=False).start()
+    link = MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{port}")).open()
+    try:
+        assert link.wait_connected(3.0)
+        started = False
+        while not fake.flight()["mission_done"]:
+            x_m = fake.pose()["pos_ned"][0]
+            ahead_cm = max(LO, min(HI + 1, int((wall_x_m - x_m) * 100)))
+            assert link.send("OBSTACLE_DISTANCE", **obstacle_kwargs(flavour, int(time.monotonic() * 1e6), ahead_cm))
+            if not started:
+                fake.start_mission()
+                started = True
+            time.sleep(0.03)
+        f = fake.flight()
+        assert not f["collided"]
+        assert f["stopped"]
+        assert 1.5 <= f["min_clearance_m"] <= 2.6, f
+        assert fake.summary()["flight"]["collided"] is False
+        assert fake.violations() == []
+    finally:
+        link.close()
+        fake.stop()
+
+
+def test_without_obstacle_data_ardupilot_flies_on_and_px4_holds():
+    wall_x_m = 1.5
+    outcomes = {}
+    for flavour in ("ardupilot", "px4"):
+        port = free_udp_port()
+        fake = FakeAutopilot(f"udpin:127.0.0.1:{port}", flavour=flavour, mission=[Leg(1.5, 2.0)],
+                             clearance=lambda ned: wall_x_m - ned[0]).start()
+        try:
+            assert wait(lambda: fake.flight()["mission_done"], 4.0)
+            outcomes[flavour] = fake.flight()
+        finally:
+            fake.stop()
+    assert outcomes["ardupilot"]["collided"]          # no proximity data: ArduPilot does not avoid
+    assert not outcomes["px4"]["collided"]            # no data: PX4 refuses to move
+    assert outcomes["px4"]["pos_ned"][0] == pytest.approx(0.0, abs=1e-6)
