@@ -453,7 +453,9 @@ class MavlinkLink:
                            orientation: int | None = None) -> None:
         """Call ``callback(RangeSample)`` for each DISTANCE_SENSOR from the
         autopilot (optionally only one orientation, e.g. 25 = down).
-        ``range_cm`` is None when signal_quality says invalid (1)."""
+        ``range_cm`` is None when signal_quality says invalid (1). ArduPilot
+        also echoes its proximity sectors as orientations 0-7: a rangefinder
+        source wants ``orientation=25``."""
         def adapt(msg: Any, t_s: float) -> None:
             if orientation is not None and msg.orientation != orientation:
                 return
