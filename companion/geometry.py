@@ -213,36 +213,40 @@ def resolve_layout_kind(configured: str, autopilot: str | None) -> str:
 # --- cached per-pixel tables -------------------------------------------------------------
 @dataclass(frozen=True)
 class _Tables:
-    base: np.ndarray       # int32 HxW: (row + 1) * nbins - min_cm; rows 0 and 73 lie outside
+    base: np.ndarray       # float32 HxW: (row + 1) * nbins - min_cm; rows 0 and 73 lie outside
     k100: np.ndarray       # float32 HxW: horizontal cm per metre of Z
     r_band: np.ndarray     # float32 HxW: largest range (cm) at which the ray is still in the band
     nbins: int             # bins per row: min..max cm, then max + 1 (free)
 
 
+_BLOCK_ROWS = 90           # rows per block: a block's temporaries fit a 2 MB L2 cache
+
+
 class _Workspace:
     """Scratch arrays for one image size, reused every frame.
 
-    Fresh 1 MB arrays cost a page fault per 4 KiB page — on a busy 2-core
-    machine that was half the run time — so every temporary is preallocated
-    and written with ``out=`` / ``dst=``. Guarded by ``_LOCK``.
+    The image is processed in blocks of rows so that every temporary of a
+    block stays in the CPU cache across the dozen passes over it, and nothing
+    is allocated per frame (a fresh 1 MB array costs a page fault per 4 KiB).
+    Guarded by ``_LOCK``.
     """
 
     def __init__(self, shape: tuple[int, int]):
         self.shape = shape
-        f32 = lambda: np.empty(shape, np.float32)          # noqa: E731
+        blk = (min(_BLOCK_ROWS, shape[0]), shape[1])
+        f32 = lambda: np.empty(blk, np.float32)            # noqa: E731
         self.fa, self.fb, self.fc, self.fd = f32(), f32(), f32(), f32()
-        self.take, self.u8 = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
-        self.cm, self.keys = np.empty(shape, np.int32), np.empty(shape, np.int32)
-        self.keys64 = np.empty(shape[0] * shape[1], np.intp)
-        self.r_floor = np.full(shape, np.finfo(np.float32).tiny, np.float32)  # range > 0
+        self.take, self.u8 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
+        self.r_floor = np.full(blk, np.finfo(np.float32).tiny, np.float32)   # range > 0
+        self.keys = np.empty(shape, np.float32)
+        self.keys64 = np.empty(shape, np.intp)
         self.spare: list[_Tables] = []                     # evicted tables, buffers to reuse
 
-    def new_tables_arrays(self):
+    def new_tables(self, nbins: int) -> _Tables:
         if self.spare:
             t = self.spare.pop()
-            return t.base, t.k100, t.r_band
-        return (np.empty(self.shape, np.int32), np.empty(self.shape, np.float32),
-                np.empty(self.shape, np.float32))
+            return _Tables(t.base, t.k100, t.r_band, nbins)
+        return _Tables(*(np.empty(self.shape, np.float32) for _ in range(3)), nbins)
 
 
 _LOCK = threading.Lock()
@@ -261,60 +265,60 @@ def clear_cache() -> None:
 
 def _outer(row_coef: np.ndarray, col_coef: np.ndarray, out: np.ndarray) -> np.ndarray:
     """``out[v, u] = row_coef[v] + col_coef[u]`` in float32."""
-    return np.add(row_coef.astype(np.float32)[:, None], col_coef.astype(np.float32)[None, :], out=out)
+    return np.add(row_coef[:, None], col_coef[None, :], out=out)
 
 
 def _inverse(x: float) -> float:
     return math.inf if x == 0.0 else 1.0 / x
 
 
-def _tables(w: _Workspace, intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
-            layout: SectorLayout, cfg: ObstacleConfig) -> _Tables:
-    key = (intr, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
-           cfg.min_distance_cm, cfg.max_distance_cm)
-    hit = _CACHE.get(key)
-    if hit is not None:
-        _CACHE.move_to_end(key)
-        return hit
-    base, k100, r_band = w.new_tables_arrays()
-    # Rotate the levelled frame so the layout's middle is straight ahead: atan2 in
-    # (-180, 180] then needs no wrap-around, and f = bearing / increment + 36 is the
-    # fractional element index (inside the layout iff 0 <= f < 72).
-    mid_deg = layout.start_deg + layout.increment_deg * layout.count / 2.0
-    m = _rz(-math.radians(mid_deg)) @ _level_matrix(roll_rad, pitch_rad) @ _mount_matrix(mount)
-    # The levelled direction per metre of Z is m @ (1, a_u, b_v): each component is an
-    # outer sum of a row term and a column term (exact; no per-pixel matrix product).
-    a = (np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx
-    b = (np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy
-    x100 = _outer(100.0 * m[0, 2] * b, 100.0 * (m[0, 0] + m[0, 1] * a), w.fa)
-    y100 = _outer(100.0 * m[1, 2] * b, 100.0 * (m[1, 0] + m[1, 1] * a), w.fb)
-    k100 = cv2.magnitude(x100, y100, k100)
-    f = np.arctan2(y100, x100, out=w.fc)
-    f = cv2.addWeighted(f, math.degrees(1.0) / layout.increment_deg, f, 0.0, layout.count / 2.0, dst=f)
-    if layout.kind == "px4":  # full circle: a bearing exactly 180 degrees from mid is element 0
-        cv2.compare(f, float(layout.count), cv2.CMP_GE, dst=w.u8)
-        f = cv2.subtract(f, float(layout.count), dst=f, mask=w.u8)
-    np.clip(f, -0.5, COUNT + 0.5, out=f)
-    np.floor(f, out=f)                                 # rows -1 and 72: outside, left and right
-    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
-    base = cv2.addWeighted(f, float(nbins), f, 0.0, float(nbins - cfg.min_distance_cm), dst=base,
-                           dtype=cv2.CV_32S)           # whole numbers: exact
-    # The band as a range limit along each ray: height h = Z * up and range r = Z * k,
-    # so low <= h <= high  <=>  r <= k / s with s = max(up / high, up / low) >= 0
-    # (the band holds 0). up / high and up / low are outer sums themselves.
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inv_hi, inv_lo = _inverse(cfg.band_high_m), _inverse(cfg.band_low_m)
-        u_hi = _outer(-m[2, 2] * inv_hi * b, -(m[2, 0] + m[2, 1] * a) * inv_hi, w.fa)
-        u_lo = _outer(-m[2, 2] * inv_lo * b, -(m[2, 0] + m[2, 1] * a) * inv_lo, w.fb)
-        s = np.fmax(u_hi, u_lo, out=w.fa)
-        np.divide(k100, s, out=r_band)                 # s = 0: a level ray, no limit
-    tables = _Tables(base, k100, r_band, nbins)
-    _CACHE[key] = tables
-    if len(_CACHE) > _CACHE_SIZE:
-        _, old = _CACHE.popitem(last=False)
-        if old.base.shape == w.shape:
-            w.spare.append(old)
-    return tables
+class _TableBuilder:
+    """Per-pixel tables for one (camera, mount, attitude, layout, band), built block by block."""
+
+    def __init__(self, intr: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
+                 layout: SectorLayout, cfg: ObstacleConfig, nbins: int):
+        # Rotate the levelled frame so the layout's middle is straight ahead: atan2 in
+        # (-180, 180] then needs no wrap-around, and f = bearing / increment + 36 is the
+        # fractional element index (inside the layout iff 0 <= f < 72).
+        mid_deg = layout.start_deg + layout.increment_deg * layout.count / 2.0
+        m = _rz(-math.radians(mid_deg)) @ _level_matrix(roll_rad, pitch_rad) @ _mount_matrix(mount)
+        # The levelled direction per metre of Z is m @ (1, a_u, b_v): each component is
+        # an outer sum of a row term and a column term (exact; no per-pixel matrix product).
+        a = (np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx
+        b = (np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy
+        f32 = np.float32
+        self.x = ((100.0 * m[0, 2] * b).astype(f32), (100.0 * (m[0, 0] + m[0, 1] * a)).astype(f32))
+        self.y = ((100.0 * m[1, 2] * b).astype(f32), (100.0 * (m[1, 0] + m[1, 1] * a)).astype(f32))
+        # The band as a range limit along each ray: height h = Z * up and range r = Z * k,
+        # so low <= h <= high  <=>  r <= k / s with s = max(up / high, up / low) >= 0
+        # (the band holds 0); up / high and up / low are outer sums themselves.
+        with np.errstate(invalid="ignore", over="ignore"):
+            inv_hi, inv_lo = _inverse(cfg.band_high_m), _inverse(cfg.band_low_m)
+            self.u_hi = ((-m[2, 2] * inv_hi * b).astype(f32), (-(m[2, 0] + m[2, 1] * a) * inv_hi).astype(f32))
+            self.u_lo = ((-m[2, 2] * inv_lo * b).astype(f32), (-(m[2, 0] + m[2, 1] * a) * inv_lo).astype(f32))
+        self.scale = math.degrees(1.0) / layout.increment_deg
+        self.px4 = layout.kind == "px4"
+        self.nbins, self.lo_cm = nbins, cfg.min_distance_cm
+
+    def block(self, w: _Workspace, r0: int, r1: int, t: _Tables) -> None:
+        n = r1 - r0
+        k100, r_band, base = t.k100[r0:r1], t.r_band[r0:r1], t.base[r0:r1]
+        x100 = _outer(self.x[0][r0:r1], self.x[1], w.fa[:n])
+        y100 = _outer(self.y[0][r0:r1], self.y[1], w.fb[:n])
+        cv2.magnitude(x100, y100, k100)
+        f = np.arctan2(y100, x100, out=w.fc[:n])
+        cv2.addWeighted(f, self.scale, f, 0.0, COUNT / 2.0, dst=f)
+        if self.px4:  # full circle: a bearing exactly 180 degrees from mid is element 0
+            over = cv2.compare(f, float(COUNT), cv2.CMP_GE, dst=w.u8[:n])
+            cv2.subtract(f, float(COUNT), dst=f, mask=over)
+        np.clip(f, -0.5, COUNT + 0.5, out=f)
+        np.floor(f, out=f)                              # rows -1 and 72: outside, left and right
+        cv2.addWeighted(f, float(self.nbins), f, 0.0, float(self.nbins - self.lo_cm), dst=base)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u_hi = _outer(self.u_hi[0][r0:r1], self.u_hi[1], w.fa[:n])
+            u_lo = _outer(self.u_lo[0][r0:r1], self.u_lo[1], w.fb[:n])
+            s = np.fmax(u_hi, u_lo, out=w.fa[:n])
+            np.divide(k100, s, out=r_band)              # s = 0: a level ray, no limit
 
 
 def _check_inputs(depth_m: np.ndarray, intr: Intrinsics, exclude_mask) -> np.ndarray:
@@ -356,38 +360,59 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
     """
     z = _check_inputs(depth_m, intrinsics, exclude_mask)
     lo_cm, hi_cm = cfg.min_distance_cm, cfg.max_distance_cm
+    nbins = hi_cm - lo_cm + 2
+    excl = exclude_mask.view(np.uint8) if exclude_mask is not None else None
+    key = (intrinsics, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
+           lo_cm, hi_cm)
     with _LOCK:
         w = _WORK.get(z.shape)
         if w is None:
             w = _WORK[z.shape] = _Workspace(z.shape)
-        t = _tables(w, intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
-        # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails every
-        # comparison, so invalid pixels drop out without a separate mask.
-        r_cm = cv2.multiply(z, t.k100, dst=w.fd)                 # horizontal range, cm
-        # Ranges beyond max (and +inf) become max + 1 first: such a point is taken (as
-        # free evidence) exactly when its ray is still in the band at max + 1, so a ray
-        # that can prove free space turns into an obstacle, never into nothing, when
-        # its depth shortens (monotone by construction).
-        np.minimum(r_cm, np.float32(hi_cm + 1), out=r_cm)
-        take = cv2.inRange(r_cm, w.r_floor, t.r_band, dst=w.take)   # 0 < r <= band limit
-        too_close = cv2.compare(z, -math.inf, cv2.CMP_EQ, dst=w.u8)  # -inf, at the pixel's bearing
-        take = cv2.bitwise_or(take, too_close, dst=take)
-        if exclude_mask is not None:
-            keep = cv2.compare(exclude_mask.view(np.uint8), 0, cv2.CMP_EQ, dst=w.u8)
-            take = cv2.bitwise_and(take, keep, dst=take)
-        # Truncation is floor here (all positive): whole cm, rounded toward the vehicle;
-        # too close (-inf) -> min; beyond max (and +inf) -> max + 1 = free.
-        np.maximum(r_cm, np.float32(lo_cm), out=r_cm)
-        with np.errstate(invalid="ignore"):                      # NaN casts to garbage; never taken
-            np.copyto(w.cm, r_cm, casting="unsafe")
-        w.keys.fill(0)                                           # row 0, outside: never counted
-        keys = cv2.add(w.cm, t.base, dst=w.keys, mask=take)
-        np.copyto(w.keys64, keys.ravel())                      # bincount wants intp
-        counts = np.bincount(w.keys64, minlength=_ROWS * t.nbins)
-    counts = counts.reshape(_ROWS, t.nbins)[1:COUNT + 1]
-    n = counts.sum(axis=1)
+        t = _CACHE.get(key)
+        builder = None
+        if t is None:
+            t = w.new_tables(nbins)
+            builder = _TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins)
+        else:
+            _CACHE.move_to_end(key)
+        for r0 in range(0, z.shape[0], _BLOCK_ROWS):
+            r1 = min(r0 + _BLOCK_ROWS, z.shape[0])
+            n = r1 - r0
+            if builder is not None:
+                builder.block(w, r0, r1, t)
+            zb = z[r0:r1]
+            # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails
+            # every comparison, so invalid pixels drop out without a separate mask.
+            r_cm = cv2.multiply(zb, t.k100[r0:r1], dst=w.fd[:n])          # horizontal range, cm
+            # Ranges beyond max (and +inf) become max + 1 first: such a point is taken
+            # (as free evidence) exactly when its ray is still in the band at max + 1, so
+            # a ray that can prove free space turns into an obstacle, never into nothing,
+            # when its depth shortens (monotone by construction).
+            np.minimum(r_cm, np.float32(hi_cm + 1), out=r_cm)
+            take = cv2.inRange(r_cm, w.r_floor[:n], t.r_band[r0:r1], dst=w.take[:n])  # 0 < r <= limit
+            too_close = cv2.compare(zb, -math.inf, cv2.CMP_EQ, dst=w.u8[:n])  # -inf, at its bearing
+            cv2.bitwise_or(take, too_close, dst=take)
+            if excl is not None:
+                cv2.bitwise_and(take, cv2.compare(excl[r0:r1], 0, cv2.CMP_EQ, dst=w.u8[:n]), dst=take)
+            # Whole cm, floored toward the vehicle; too close (-inf) -> min; beyond max
+            # (and +inf) -> max + 1 = free. Keys are exact whole numbers in float32.
+            np.maximum(r_cm, np.float32(lo_cm), out=r_cm)
+            np.floor(r_cm, out=r_cm)
+            keys = w.keys[r0:r1]
+            keys.fill(0.0)                                                # row 0: never counted
+            cv2.add(r_cm, t.base[r0:r1], dst=keys, mask=take)
+            np.copyto(w.keys64[r0:r1], keys, casting="unsafe")
+        if builder is not None:
+            _CACHE[key] = t
+            if len(_CACHE) > _CACHE_SIZE:
+                _, old = _CACHE.popitem(last=False)
+                if old.k100.shape == w.shape:
+                    w.spare.append(old)
+        counts = np.bincount(w.keys64.ravel(), minlength=_ROWS * nbins)
+    counts = counts.reshape(_ROWS, nbins)[1:COUNT + 1]
+    n_points = counts.sum(axis=1)
     first = np.argmax(counts > 0, axis=1)
-    out = np.where(n >= cfg.min_points, first + lo_cm, UNKNOWN_CM)
+    out = np.where(n_points >= cfg.min_points, first + lo_cm, UNKNOWN_CM)
     return out.astype(np.uint16)
 
 

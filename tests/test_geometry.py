@@ -397,3 +397,23 @@ def test_band_loop_shortcut_behaves_like_the_common_script():
     assert (geometry.band_loop_distances_cm(far, INTR, 0.0, CFG) == UNKNOWN).all()  # free -> unknown
     layout = geometry.band_loop_layout(INTR)
     assert layout.angle_offset_deg == pytest.approx(-HFOV_DEG / 2)   # the left edge, not the centre
+
+
+def test_image_height_not_a_multiple_of_the_processing_block():
+    # ZED VGA: 672x376 (the last block of rows is partial). A wall square to the axis
+    # at 3 m: range 3 / cos(t) along bearing t, every element observed.
+    intr = Intrinsics(264.0, 264.0, 335.5, 187.5, 672, 376)
+    layout = geometry.make_layout("fov", [(intr, Mount())])
+    depth = np.full((376, 672), 3.0, dtype=np.float32)
+    depth[370:, :] = 1.0          # a near ledge in the bottom rows: 1 m below the camera, out of band
+    got = geometry.obstacle_distances_cm(depth, intr, Mount(), 0.0, 0.0, layout, CFG)
+    for j in range(72):
+        lo, hi = element_edges_deg(layout, j)
+        nearest = 0.0 if lo <= 0 <= hi else min(abs(lo), abs(hi))
+        expected = math.floor(300 / math.cos(math.radians(nearest)))
+        assert expected - 1 <= got[j] <= expected + 3, (j, got[j], expected)
+    # Something 0.4 m ahead in the last 4 rows: height -0.4 * (372 - 187.5) / 264 = -0.28 m,
+    # inside the band; range 0.4 * hypot(1, a) with |a| < 0.02.
+    depth[372:, 330:340] = 0.4
+    got = geometry.obstacle_distances_cm(depth, intr, Mount(), 0.0, 0.0, layout, CFG)
+    assert got.min() in (39, 40)
