@@ -294,11 +294,8 @@ class Daemon:
 HEALTH_NAMES = {3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL"}
 
 
-def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: str = "run"):
-    """Compose a daemon from configuration: the composition root."""
-    from . import sources
-    from .link import MavlinkLink
-
+def make_pipeline(cfg: Config) -> Pipeline:
+    """The pure core as configured: enhancer, fusion, geometry. Replay builds it the same way."""
     enhancer = None
     if cfg.enhancer.name != "none":
         from .enhance import make_enhancer
@@ -307,11 +304,30 @@ def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: st
     if cfg.fusion.enabled and cfg.rangefinder.source != "none":
         from .fusion import ScaleFusion
         fusion = ScaleFusion(cfg.fusion, cfg.rangefinder, cfg.camera)
-    tap = recorder.tap if recorder is not None else None
-    link = MavlinkLink(cfg.link, clock=clock, tap=tap)
-    depth = sources.open_depth_source(cfg, clock, world=world)
-    rng = sources.open_range_source(cfg, clock, link=link, world=world)
-    return Daemon(cfg, Pipeline(cfg, enhancer, fusion), link, depth, rng, recorder, clock)
+    return Pipeline(cfg, enhancer, fusion)
+
+
+def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: str = "run"):
+    """Compose a daemon from configuration: the composition root.
+
+    On failure the recorder is closed, so a run that never started leaves a closed run folder
+    whose events say why.
+    """
+    from . import sources
+    from .link import MavlinkLink
+
+    try:
+        pipeline = make_pipeline(cfg)
+        tap = recorder.tap if recorder is not None else None
+        link = MavlinkLink(cfg.link, clock=clock, tap=tap)
+        depth = sources.open_depth_source(cfg, clock, world=world)
+        rng = sources.open_range_source(cfg, clock, link=link, world=world)
+    except Exception as exc:
+        if recorder is not None:
+            recorder.event("start_failed", clock(), error=str(exc))
+            recorder.close()
+        raise
+    return Daemon(cfg, pipeline, link, depth, rng, recorder, clock)
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:

@@ -45,22 +45,8 @@ KINDS = ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR")
 
 def make_pipeline(cfg: Config):
     """The pipeline the daemon builds for ``cfg`` (enhancer + fusion + core), without any I/O."""
-    try:
-        from .daemon import make_pipeline as daemon_make_pipeline  # the daemon's own, when it has one
-    except ImportError:
-        daemon_make_pipeline = None
-    if daemon_make_pipeline is not None:
-        return daemon_make_pipeline(cfg)
-    from .pipeline import Pipeline
-    enhancer = None
-    if cfg.enhancer.name != "none":
-        from .enhance import make_enhancer
-        enhancer = make_enhancer(cfg.enhancer.name, cfg.enhancer)
-    fusion = None
-    if cfg.fusion.enabled and cfg.rangefinder.source != "none":
-        from .fusion import ScaleFusion
-        fusion = ScaleFusion(cfg.fusion, cfg.rangefinder, cfg.camera)
-    return Pipeline(cfg, enhancer, fusion)
+    from .daemon import make_pipeline as daemon_make_pipeline   # one recipe, so the two never drift
+    return daemon_make_pipeline(cfg)
 
 
 # --- comparison ----------------------------------------------------------------------------

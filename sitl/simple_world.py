@@ -32,9 +32,15 @@ class SimpleWorld:
         self.height_m = height_m
         self.seed = seed
         k = intrinsics
-        u = (np.arange(k.width, dtype=np.float32) - k.cx) / k.fx
-        v = (np.arange(k.height, dtype=np.float32) - k.cy) / k.fy
-        self._a, self._b = np.meshgrid(u, v)        # ray = (a, b, 1) in the camera frame
+        self._a = (np.arange(k.width, dtype=np.float32) - k.cx) / k.fx   # ray = (a, b, 1), camera frame
+        b = (np.arange(k.height, dtype=np.float32) - k.cy) / k.fy
+        with np.errstate(divide="ignore"):
+            floor = np.where(b > 0, height_m / b, np.inf).astype(np.float32)
+        self._floor = np.broadcast_to(floor[:, None], (k.height, k.width))
+        # A small bank of noise and hole fields, picked per frame: deterministic and cheap.
+        rng = np.random.default_rng(seed)
+        self._noise = rng.standard_normal((4, k.height, k.width), dtype=np.float32)
+        self._holes = rng.random((4, k.height, k.width), dtype=np.float32) < 0.05
 
     def wall_m(self, t_s: float) -> float:
         return 5.5 - 4.0 * math.cos(0.25 * t_s)
@@ -44,31 +50,26 @@ class SimpleWorld:
         return 3.0 + 0.5 * math.sin(0.1 * t_s), 1.6 * math.sin(0.3 * t_s), 0.25
 
     def true_depth_m(self, t_s: float) -> np.ndarray:
-        a, b = self._a, self._b
-        z = np.full(a.shape, self.wall_m(t_s), dtype=np.float32)   # wall: Z = distance
-        with np.errstate(divide="ignore", invalid="ignore"):
-            floor = np.where(b > 0, self.height_m / b, np.inf).astype(np.float32)
-        z = np.minimum(z, floor)
-        # Vertical cylinder: (t - px)^2 + (t a - py)^2 = r^2 (t = Z for this ray form).
+        a = self._a
+        # A vertical cylinder only depends on the ray's horizontal part (1, a): one value per
+        # column, (t - px)^2 + (t a - py)^2 = r^2 with t = Z for this ray form.
         px, py, r = self.pillar(t_s)
         qa = 1.0 + a * a
         qb = -2.0 * (px + a * py)
-        qc = px * px + py * py - r * r
-        disc = qb * qb - 4.0 * qa * qc
-        hit = disc >= 0
-        t_hit = np.where(hit, (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * qa), np.inf)
-        return np.minimum(z, np.where(t_hit > 0, t_hit, np.inf)).astype(np.float32)
+        disc = qb * qb - 4.0 * qa * (px * px + py * py - r * r)
+        t_hit = np.where(disc >= 0, (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * qa), np.inf)
+        column = np.minimum(np.where(t_hit > 0, t_hit, np.inf), self.wall_m(t_s)).astype(np.float32)
+        return np.minimum(self._floor, column[None, :])
 
     def camera_depth_m(self, t_s: float, seq: int) -> np.ndarray:
         """True depth degraded like a stereo camera: noise ~ Z^2, holes, ZED range limits."""
-        rng = np.random.default_rng((self.seed, seq))
         z = self.true_depth_m(t_s)
         k = self.intrinsics
         sigma_d_px = 0.3
-        noisy = z + rng.standard_normal(z.shape, dtype=np.float32) * (z * z * sigma_d_px
-                                                                    / (k.fx * k.baseline_m))
-        noisy = noisy.astype(np.float32)
-        noisy[rng.random(z.shape) < 0.05] = np.nan
+        i, shift = seq % 4, (seq * 7919) % k.width
+        noise = np.roll(self._noise[i], shift, axis=1)
+        noisy = z + noise * (z * z * np.float32(sigma_d_px / (k.fx * k.baseline_m)))
+        noisy[np.roll(self._holes[(i + 1) % 4], shift, axis=1)] = np.nan
         noisy[noisy > 20.0] = np.inf
         noisy[noisy < 0.3] = -np.inf
         return noisy
