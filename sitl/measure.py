@@ -151,12 +151,24 @@ def measure_zed(lux_levels=(300.0, 3.0, 0.3), seed: int = 0) -> dict:
             "median_rel_error": round(float(np.median(rel)), 4), "rel_error_over_5pct": round(float((rel > 0.05).mean()), 4),
             "error_by_depth": err_rows, "error_exponent_p": _exponent(err_rows)}
     out["sim_truth"] = depth_stats(f.truth_m, cam.intrinsics.fx)
+    # The product's default size: the real sample resampled (nearest) to 640x360, the simulator at 640x360.
+    small = cv2.resize(real, (640, 360), interpolation=cv2.INTER_NEAREST)
+    out["real_zed2i_as_640x360"] = depth_stats(small, 264.0)
+    cam = StereoCamera(get_scene("room"), "640x360")
+    for lux in (300.0, 30.0, 3.0, 0.3):
+        f = cam.capture(st, 0.0, lux, rng)
+        out[f"sim_640x360_sgbm_{lux:g}lux"] = depth_stats(f.depth_m, cam.intrinsics.fx)
+        ok = np.isfinite(f.depth_m) & np.isfinite(f.truth_m)
+        err_rows = noise_rows(f.truth_m[ok], (f.depth_m - f.truth_m)[ok], cam.intrinsics.fx, 0.12)
+        out[f"sim_640x360_sgbm_{lux:g}lux"]["vs_truth"] = {"error_by_depth": err_rows,
+                                                           "error_exponent_p": _exponent(err_rows)}
     return out
 
 
 def measure_wall(lux_levels=(0.1, 0.3, 3.0, 30.0), autopilot: str = "ardupilot", seed: int = 0) -> list[dict]:
     from .scenarios import run_scenario
-    keep = ("light_lux", "autopilot", "min_clearance_m", "final_clearance_m", "final_speed_mps", "collided", "stopped",
+    keep = ("light_lux", "autopilot", "min_target_clearance_m", "final_target_clearance_m", "min_clearance_m",
+            "final_speed_mps", "collided", "stopped", "distance_travelled_m",
             "violation_count", "mean_valid_depth_fraction", "frames", "wall_time_s", "margin_m")
     rows = []
     for lux in lux_levels:

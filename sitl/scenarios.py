@@ -124,11 +124,19 @@ class _Link:
         self.queue: collections.deque = collections.deque()
         self.violations: list[str] = []
         self.sent = collections.Counter()
+        self.next_hb_s = -math.inf
 
     def send(self, name: str, kwargs: dict, deliver_s: float) -> None:
         msg = getattr(self.tx, f"{name.lower()}_encode")(**kwargs)
         self.queue.append((deliver_s, msg.pack(self.tx)))
         self.sent[name] += 1
+
+    def heartbeat(self, now_s: float, system_status: int) -> None:
+        """The companion's 1 Hz HEARTBEAT (type 18 onboard controller, autopilot 8 invalid)."""
+        if now_s >= self.next_hb_s - 1e-9:
+            self.next_hb_s = now_s + 1.0
+            self.send("HEARTBEAT", {"type": 18, "autopilot": 8, "base_mode": 0, "custom_mode": 0,
+                                    "system_status": system_status}, now_s + 0.005)
 
     def deliver(self, now_s: float) -> None:
         while self.queue and self.queue[0][0] <= now_s:
@@ -193,14 +201,16 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
     if start_distance_m is not None:
         ahead = _distance_ahead(scene, (x0, y0, -sc.height_m))
         x0 += ahead - float(start_distance_m)
+    target = _primitive_ahead(scene, (x0, y0, -sc.height_m))      # the wall / end wall flown toward
     start = VehicleState(T0_S, (x0, y0, -sc.height_m))
     vehicle = VehicleModel(start)
     state = start
     min_clear = clearance_m(scene, state.pos_ned, obstacles)
+    min_target = clearance_m(scene, state.pos_ned, [target])
     collided = False
     frames = 0
     valid_frac = []
-    next_cam_s, next_hb_s = T0_S, T0_S
+    next_cam_s = T0_S
     latest_range = None
     cam_period = 1.0 / fps
     wall0 = time.perf_counter()
@@ -228,10 +238,7 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
         tick = pipeline.on_tick(t)
         if tick is not None:
             link.send("OBSTACLE_DISTANCE", tick, t + 0.005)
-        if t >= next_hb_s - 1e-9:
-            next_hb_s += 1.0
-            link.send("HEARTBEAT", {"type": 18, "autopilot": 8, "base_mode": 0, "custom_mode": 0,
-                                    "system_status": pipeline.system_status(t)}, t + 0.005)
+        link.heartbeat(t, pipeline.system_status(t))
         link.deliver(t)
         # Autopilot reaction and vehicle motion.
         model.vehicle_yaw_rad = state.yaw_rad
@@ -240,6 +247,7 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
             state = vehicle.step(PHYSICS_DT_S, vx, vy, sc.height_m)
         clear = clearance_m(scene, state.pos_ned, obstacles)
         min_clear = min(min_clear, clear)
+        min_target = min(min_target, clearance_m(scene, state.pos_ned, [target]))
         if clear < vehicle_radius_m:
             collided = True
             break
@@ -253,6 +261,8 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
            "seed": seed, "min_clearance_m": round(float(min_clear), 3), "collided": collided,
            "stopped": stopped, "final_clearance_m": round(float(clear), 3),
            "final_speed_mps": round(speed, 3), "violations": violations,
+           "target": scene.primitives[target].name, "min_target_clearance_m": round(float(min_target), 3),
+           "final_target_clearance_m": round(clearance_m(scene, state.pos_ned, [target]), 3),
            "distance_travelled_m": round(math.hypot(state.pos_ned[0] - x0, state.pos_ned[1] - y0), 3),
            "violation_count": len(link.violations), "sim_time_s": round(state.t_s - T0_S, 3),
            "frames": frames, "mean_valid_depth_fraction": round(float(np.mean(valid_frac)), 4) if valid_frac else 0.0,
@@ -260,6 +270,14 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
            "margin_m": model_params.get("AVOID_MARGIN", model_params.get("CP_DIST"))}
     out["passed"] = (not collided) and not violations and (stopped or not sc.must_stop)
     return out
+
+
+def _primitive_ahead(scene: Scene, pos) -> int:
+    from .raycast import cast
+    _, ids = cast(scene, np.asarray(pos, float), np.array([[1.0, 0.0, 0.0]], np.float32))
+    if ids[0] < 0:
+        raise ConfigError("scenario: nothing ahead of the start position in this scene")
+    return int(ids[0])
 
 
 def _distance_ahead(scene: Scene, pos) -> float:
@@ -305,6 +323,7 @@ def _screen(sc: Scenario, scene: Scene, cam: StereoCamera, pipeline, link, rng, 
                 e = pipeline.enhancer.enhance(frame).depth_m[v - 2:v + 3, u - 2:u + 3]
                 if np.isfinite(e).any():
                     enh_means.append(float(e[np.isfinite(e)].mean()))
+            link.heartbeat(t, pipeline.system_status(t))
             res = pipeline.on_frame(frame, Attitude(t, 0.0, 0.0, 0.0), None, t + 0.03)
             if res.obstacle is not None:
                 link.send("OBSTACLE_DISTANCE", res.obstacle, t + 0.06)
