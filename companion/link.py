@@ -365,6 +365,7 @@ class MavlinkLink:
             mavlink2.MAVLINK_MSG_ID_ATTITUDE: _Pending(cfg.attitude_hz),
             mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: _Pending(_SYSTEM_TIME_HZ)}
         self._subscribers: dict[str, list[Callable]] = collections.defaultdict(list)
+        self._outstanding: tuple[int, float] | None = None   # (msg id, sent at) awaiting its ACK
         self._counters = collections.Counter()
         self._last_error = ""
         self._ts_next_s = 0.0
@@ -630,12 +631,19 @@ class MavlinkLink:
                     (att_rx is None or now - att_rx > _ATTITUDE_WATCHDOG_S)
                     and now - att_p.last_request_s > _ATTITUDE_WATCHDOG_S):
                 att_p.acked = False  # asked and acknowledged, yet nothing comes: ask again
+            # One request in flight at a time: COMMAND_ACK does not say which message it
+            # answers, so this is what lets an ACK be matched to its request.
             due = []
-            for mid, p in self._wanted.items():
-                if not p.acked and now - p.last_request_s >= _REQUEST_RETRY_S:
-                    p.last_request_s = now
-                    p.requests += 1
-                    due.append((mid, p.hz))
+            if self._outstanding is not None and now - self._outstanding[1] >= _REQUEST_RETRY_S:
+                self._outstanding = None          # lost request or lost ACK: free the slot
+            if self._outstanding is None:
+                for mid, p in self._wanted.items():
+                    if not p.acked and now - p.last_request_s >= _REQUEST_RETRY_S:
+                        p.last_request_s = now
+                        p.requests += 1
+                        self._outstanding = (mid, now)
+                        due.append((mid, p.hz))
+                        break
             send_ts = now >= self._ts_next_s
             if send_ts:
                 self._ts_next_s = now + _TIMESYNC_PERIOD_S
@@ -732,15 +740,14 @@ class MavlinkLink:
             return None
         if mtype == "COMMAND_ACK":
             if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
-                # the ACK does not say which message; it answers the oldest outstanding request
                 with self._state_lock:
-                    waiting = [p for p in self._wanted.values() if not p.acked and p.requests]
-                    if waiting:
-                        oldest = min(waiting, key=lambda p: p.last_request_s)
+                    pending = self._wanted.get(self._outstanding[0]) if self._outstanding else None
+                    self._outstanding = None
+                    if pending is not None:
                         if msg.result == mavlink2.MAV_RESULT_ACCEPTED:
-                            oldest.acked = True
+                            pending.acked = True
                         else:  # refused: ask again, but not every second
-                            oldest.last_request_s = now + _REJECTED_RETRY_S - _REQUEST_RETRY_S
+                            pending.last_request_s = now + _REJECTED_RETRY_S - _REQUEST_RETRY_S
             return now
         boot_ms = getattr(msg, "time_boot_ms", None)
         if boot_ms is not None and src[1] == _AUTOPILOT_COMPID:
@@ -800,6 +807,7 @@ class MavlinkLink:
         self._reset_requests()
 
     def _reset_requests(self) -> None:
+        self._outstanding = None
         for p in self._wanted.values():
             p.acked = False
             p.last_request_s = -math.inf

@@ -12,7 +12,8 @@ speaks MAVLink 2 through the same transports as the companion
   streamed by default, like a real vehicle whose stream rates are not set;
 * answers TIMESYNC requests and sends its own (to see the companion answer);
 * optionally streams a downward DISTANCE_SENSOR (``rangefinder`` profile:
-  t_s -> cm or None), and as ArduPilot echoes its proximity sectors back as
+  t_s -> cm or None) at ``rangefinder_hz`` -- as if its stream rates were set --
+  or at the rate asked for; and as ArduPilot echoes its proximity sectors back as
   DISTANCE_SENSOR orientation 0-7;
 * feeds everything it receives to ``sitl.autopilot_model.ProximityModel``,
   which interprets it the way that autopilot does and reports contract
@@ -67,7 +68,8 @@ __all__ = ["FakeAutopilot", "Leg", "level", "sine_pitch", "constant", "main"]
 
 AUTOPILOT_CODES = {"ardupilot": mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, "px4": mavlink2.MAV_AUTOPILOT_PX4}
 _STREAMABLE = {mavlink2.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE", mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: "SYSTEM_TIME",
-               mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED"}
+               mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+               mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR: "DISTANCE_SENSOR"}
 _DEFAULT_STREAM_HZ = 4.0   # what interval 0 ("the default rate") means here
 # A vehicle set up per docs/autopilot-setup.md: collision prevention on for PX4.
 CONFIGURED_PARAMS = {"ardupilot": {}, "px4": {"CP_DIST": 2.0}}
@@ -501,6 +503,11 @@ class FakeAutopilot:
         elif mid not in _STREAMABLE or (mid == mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
                                         and self._position is None and not self._mission):
             result = mavlink2.MAV_RESULT_UNSUPPORTED
+        elif mid == mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR:
+            # the rangefinder stream (if the vehicle has one) changes rate; nothing else
+            result = mavlink2.MAV_RESULT_ACCEPTED if self._rangefinder is not None else mavlink2.MAV_RESULT_UNSUPPORTED
+            if self._rangefinder is not None and interval_us > 0:
+                self._rangefinder_hz = 1e6 / interval_us
         else:
             result = mavlink2.MAV_RESULT_ACCEPTED
             with self._lock:

@@ -185,16 +185,23 @@ def test_answers_timesync_requests_and_requests_streams(peer):
         reply = [m for m in peer.of("TIMESYNC") if m.ts1 == 123456789 and m.tc1 != 0]
         assert len(reply) == 1
         assert abs(reply[0].tc1 * 1e-9 - time.monotonic()) < 1.0      # our clock, in ns
-        peer.pump(1.5, until=lambda: len(peer.of("COMMAND_LONG")) >= 2)
-        cmds = peer.of("COMMAND_LONG")
-        asked = {int(c.param1): c.param2 for c in cmds if c.command == 511}
-        assert asked[30] == pytest.approx(1e6 / 50.0)         # ATTITUDE at cfg.attitude_hz
-        assert asked[2] == pytest.approx(1e6)                 # SYSTEM_TIME at 1 Hz
-        assert all(c.target_system == 1 and c.target_component == 1 for c in cmds)
-        # unanswered requests are repeated
-        n = len(cmds)
-        peer.pump(1.5, until=lambda: len(peer.of("COMMAND_LONG")) > n)
-        assert len(peer.of("COMMAND_LONG")) > n
+        # one SET_MESSAGE_INTERVAL in flight at a time (an ACK does not say which message it answers);
+        # unanswered, it is asked again
+        peer.pump(2.5, until=lambda: len(peer.of("COMMAND_LONG")) >= 2)
+        first, again = peer.of("COMMAND_LONG")[:2]
+        assert (first.command, int(first.param1), first.param2) == (511, 30, pytest.approx(1e6 / 50.0))
+        assert (again.command, int(again.param1)) == (511, 30)
+        assert (first.target_system, first.target_component) == (1, 1)
+        peer.send("command_ack", command=511, result=0)
+        # acknowledged: the next one (SYSTEM_TIME at 1 Hz) follows without waiting for a timeout
+        peer.pump(0.5, until=lambda: any(int(c.param1) == 2 for c in peer.of("COMMAND_LONG")))
+        st_req = [c for c in peer.of("COMMAND_LONG") if int(c.param1) == 2]
+        assert st_req and st_req[0].param2 == pytest.approx(1e6)
+        peer.send("command_ack", command=511, result=0)
+        deadline = time.monotonic() + 1
+        while len(link.status().intervals_acked) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}
     finally:
         link.close()
 
