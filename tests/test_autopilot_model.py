@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from companion.errors import ConfigError
 from companion.link import new_mav
@@ -379,3 +380,26 @@ def test_unknown_parameter_is_refused_with_its_name():
         ProximityModel("px4", {"CP_DSIT": 2.0})
     with pytest.raises(ConfigError, match="flavour"):
         ProximityModel("inav")
+
+
+# -- any message at all -------------------------------------------------------------------
+
+_u16 = st.integers(0, 65535)
+
+
+@settings(max_examples=150, deadline=None)
+@given(flavour=st.sampled_from(["ardupilot", "px4"]), d=st.lists(_u16, min_size=72, max_size=72),
+       inc=st.integers(0, 255), inc_f=st.floats(-400, 400, allow_nan=False, width=32),
+       offset=st.floats(-720, 720, allow_nan=False, width=32), frame=st.integers(0, 25), lo=_u16, hi=_u16,
+       t_s=st.floats(0, 1e4), vx=st.floats(-20, 20), vy=st.floats(-20, 20))
+def test_any_obstacle_distance_is_survived(flavour, d, inc, inc_f, offset, frame, lo, hi, t_s, vx, vy):
+    m = ProximityModel(flavour, {"CP_DIST": 2.0} if flavour == "px4" else None)
+    v = m.handle(obstacle(d, inc_f=inc_f, inc=inc, offset=offset, frame=frame, lo=lo, hi=hi), t_s)
+    assert all(isinstance(x, str) and ":" in x for x in v)
+    for s in m.sectors(t_s):
+        assert s is None or (lo * 0.01 <= s.distance_m <= hi * 0.01 and 0 <= s.angle_deg < 360)
+    assert all(0 <= b <= 65535 for b in m.bins(t_s))
+    ax, ay = m.limit_velocity(vx, vy, t_s)
+    assert math.isfinite(ax) and math.isfinite(ay)
+    # avoidance never speeds the vehicle up
+    assert math.hypot(ax, ay) <= math.hypot(vx, vy) + 1e-6
