@@ -73,16 +73,16 @@ class Pipeline:
     """Frame -> enhancer -> fusion -> geometry -> message kwargs.
 
     ``layout_kind`` is 'fov' or 'px4'; with config layout 'auto' the daemon
-    calls :meth:`set_autopilot` when the heartbeat tells which autopilot it is
-    (ArduPilot until told otherwise: 'fov' is also safe for PX4 readers only
-    when the increment is >= 5 degrees, so PX4 is switched as soon as known).
+    calls :meth:`set_autopilot` when the heartbeat tells which autopilot it is.
+    Until then the core uses 'px4' (5-degree elements over 360 degrees), the
+    one layout both autopilots read correctly.
     """
 
     def __init__(self, cfg: Config, enhancer=None, fusion=None):
         self.cfg = cfg
         self.enhancer = enhancer
         self.fusion = fusion
-        self._autopilot = "ardupilot"
+        self._autopilot: str | None = None
         self._layout_cache: dict = {}
         self._last_frame_t_s: float | None = None
         self._last_sent_t_s: float | None = None     # capture time of the last frame sent
@@ -104,7 +104,9 @@ class Pipeline:
         5 degrees in BODY_FRD (it reads past the array), so 'fov' is refused once PX4 is heard."""
         if self._autopilot == "px4":
             return "px4"
-        return "fov" if self.cfg.obstacle.layout == "auto" else self.cfg.obstacle.layout
+        if self.cfg.obstacle.layout == "auto":
+            return "fov" if self._autopilot == "ardupilot" else "px4"
+        return self.cfg.obstacle.layout
 
     @property
     def layout_overridden(self) -> bool:

@@ -83,6 +83,8 @@ def test_range_path(core):
 
 def test_layout_follows_the_autopilot_unless_configured():
     auto = Pipeline(load_config(None))
+    assert auto.layout_kind == "px4"          # unknown autopilot: the layout both read right
+    auto.set_autopilot("ardupilot")
     assert auto.layout_kind == "fov"
     auto.set_autopilot("px4")
     assert auto.layout_kind == "px4"

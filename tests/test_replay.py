@@ -54,6 +54,7 @@ def record_run(base: Path, cfg: Config, n_frames: int = 30, stale_after: int | N
                 frame = DepthFrame(t, world.camera_depth_m(t, i), intrinsics, source="sim", seq=i)
                 att = Attitude(t, 0.02 * np.sin(i / 5), 0.05 * np.cos(i / 7))
                 now = t + 0.015
+                pipe.set_autopilot("ardupilot")     # as the daemon does before every frame
                 rec.input_frame(frame, att, latest, now, "ardupilot")
                 res = pipe.on_frame(frame, att, latest, now)
                 if res.obstacle is not None:
