@@ -90,6 +90,7 @@ class Pipeline:
         self._tokens_at_s: float | None = None
         self._stale_announced = False
         self._last_range_t_s: float | None = None
+        self._last_range_boot_ms = 0
         self.frames_in = 0
         self.frames_refused = 0
 
@@ -212,4 +213,8 @@ class Pipeline:
         if self._last_range_t_s is not None and sample.t_s <= self._last_range_t_s:
             return None  # a repeated sample is not news
         self._last_range_t_s = sample.t_s
-        return messages.distance_sensor_kwargs(sample, max(1, int(time_boot_ms)))
+        # ArduPilot applies a DISTANCE_SENSOR only when time_boot_ms changes: two samples in the
+        # same millisecond (a source catching up) must still carry distinct, rising stamps.
+        boot_ms = max(1, int(time_boot_ms), self._last_range_boot_ms + 1)
+        self._last_range_boot_ms = boot_ms
+        return messages.distance_sensor_kwargs(sample, boot_ms)

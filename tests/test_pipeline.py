@@ -77,6 +77,8 @@ def test_range_path(core):
     kw = core.on_range(down, 2.0, time_boot_ms=2000)
     assert kw["current_distance"] == 120 and kw["orientation"] == 25 and kw["time_boot_ms"] == 2000
     assert core.on_range(down, 2.01, time_boot_ms=2010) is None            # the same sample is not news
+    catching_up = RangeSample(t_s=2.0004, range_cm=121, min_cm=5, max_cm=4000, orientation=25)
+    assert core.on_range(catching_up, 2.0005, time_boot_ms=2000)["time_boot_ms"] == 2001
     forward = RangeSample(t_s=2.1, range_cm=300, min_cm=5, max_cm=4000, orientation=0)
     assert core.on_range(forward, 2.1, time_boot_ms=2100) is None          # never into the proximity instance
 
