@@ -200,14 +200,18 @@ def make_layout(kind: str, cameras: list[tuple[Intrinsics, Mount]]) -> SectorLay
 def resolve_layout_kind(configured: str, autopilot: str | None) -> str:
     """'fov' or 'px4' from the config value ('auto'|'fov'|'px4') and the autopilot kind.
 
-    'auto' picks 'px4' for PX4 (its reader mishandles increments under 5
-    degrees in BODY_FRD) and 'fov' for ArduPilot or an autopilot not yet heard.
+    PX4 always gets 'px4': its reader mishandles elements narrower than 5
+    degrees in BODY_FRD (it reads past the array), whatever the config says.
+    'auto' gives 'fov' for ArduPilot and 'px4' for an autopilot not yet heard,
+    the layout both autopilots read correctly. Same rule as Pipeline.layout_kind.
     """
-    if configured in ("fov", "px4"):
-        return configured
-    if configured != "auto":
+    if configured not in ("auto", "fov", "px4"):
         raise ConfigError(f"config key 'obstacle.layout' = {configured!r}: must be auto, fov or px4")
-    return "px4" if autopilot == "px4" else "fov"
+    if autopilot == "px4":
+        return "px4"
+    if configured == "auto":
+        return "fov" if autopilot == "ardupilot" else "px4"
+    return configured
 
 
 # --- cached per-pixel tables -------------------------------------------------------------

@@ -270,8 +270,12 @@ def test_layout_kind_is_checked():
         geometry.make_layout("auto", [(INTR, Mount())])
     assert geometry.resolve_layout_kind("auto", "px4") == "px4"
     assert geometry.resolve_layout_kind("auto", "ardupilot") == "fov"
-    assert geometry.resolve_layout_kind("auto", None) == "fov"
+    assert geometry.resolve_layout_kind("auto", None) == "px4"      # not heard yet: safe for both
+    assert geometry.resolve_layout_kind("fov", "px4") == "px4"      # PX4 misreads narrow elements
     assert geometry.resolve_layout_kind("px4", "ardupilot") == "px4"
+    assert geometry.resolve_layout_kind("fov", None) == "fov"
+    with pytest.raises(ConfigError, match="obstacle.layout"):
+        geometry.resolve_layout_kind("wide", None)
     with pytest.raises(ValueError):
         geometry.SectorLayout("fov", -1.0, 0.0)
     with pytest.raises(ValueError):
