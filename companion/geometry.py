@@ -318,11 +318,12 @@ class _TableBuilder:
         np.clip(f, -0.5, COUNT + 0.5, out=f)
         np.floor(f, out=f)                              # rows -1 and 72: outside, left and right
         cv2.addWeighted(f, float(self.nbins), f, 0.0, float(self.nbins - self.lo_cm), dst=base)
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             u_hi = _outer(self.u_hi[0][r0:r1], self.u_hi[1], w.fa[:n])
             u_lo = _outer(self.u_lo[0][r0:r1], self.u_lo[1], w.fb[:n])
             s = np.fmax(u_hi, u_lo, out=w.fa[:n])
             np.divide(k100, s, out=r_band)              # s = 0: a level ray, no limit
+            np.abs(r_band, out=r_band)                  # s = -0.0 (exactly level) gave -inf
 
 
 def _check_inputs(depth_m: np.ndarray, intr: Intrinsics, exclude_mask) -> np.ndarray:
@@ -365,7 +366,7 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
     z = _check_inputs(depth_m, intrinsics, exclude_mask)
     lo_cm, hi_cm = cfg.min_distance_cm, cfg.max_distance_cm
     nbins = hi_cm - lo_cm + 2
-    excl = exclude_mask.view(np.uint8) if exclude_mask is not None else None
+    excl = np.ascontiguousarray(exclude_mask).view(np.uint8) if exclude_mask is not None else None
     key = (intrinsics, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
            lo_cm, hi_cm)
     with _LOCK:

@@ -421,3 +421,17 @@ def test_image_height_not_a_multiple_of_the_processing_block():
     depth[372:, 330:340] = 0.4
     got = geometry.obstacle_distances_cm(depth, intr, Mount(), 0.0, 0.0, layout, CFG)
     assert got.min() in (39, 40)
+
+
+def test_an_exactly_level_ray_is_not_dropped():
+    # cy on a pixel centre: row 180 looks exactly level (height 0 at any range), where
+    # float signs of zero once turned its band limit into -inf.
+    intr = Intrinsics(264.0, 264.0, 319.5, 180.0, 640, 360)
+    cfg = ObstacleConfig(min_points=1)
+    layout = geometry.make_layout("fov", [(intr, Mount())])
+    depth = np.full((360, 640), np.nan, dtype=np.float32)
+    depth[180, :] = np.inf
+    assert (geometry.obstacle_distances_cm(depth, intr, Mount(), 0.0, 0.0, layout, cfg) == FREE).all()
+    depth[180, 318:322] = 5.0
+    got = geometry.obstacle_distances_cm(depth, intr, Mount(), 0.0, 0.0, layout, cfg)
+    assert got[35] == 500 and got[36] == 500

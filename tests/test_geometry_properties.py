@@ -16,15 +16,18 @@ from companion.frame import Intrinsics, Mount
 
 H, W = 8, 12
 INTR = Intrinsics(6.0, 6.0, 5.5, 3.5, W, H)
+# A principal point on a pixel centre makes rays exactly level or exactly ahead (signed zeros).
+intrinsics = st.sampled_from([INTR, Intrinsics(6.0, 6.0, 6.0, 4.0, W, H), Intrinsics(4.0, 7.0, 0.0, 7.5, W, H)])
 
 special = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, -1.0, 1e-30, 0.05, 0.3, 19.99, 20.0,
                            20.01, 20.02, 1e30])
 depth_values = st.one_of(special, st.floats(-50.0, 60.0, width=32),
                          st.floats(allow_nan=True, allow_infinity=True, width=32))
 depths = hnp.arrays(np.float32, (H, W), elements=depth_values)
-angles_rad = st.floats(-0.6, 0.6)
-mounts = st.builds(Mount, yaw_deg=st.floats(-180.0, 180.0), pitch_deg=st.floats(-30.0, 30.0),
-                   roll_deg=st.floats(-20.0, 20.0))
+angles_rad = st.one_of(st.just(0.0), st.floats(-0.6, 0.6))
+mounts = st.one_of(st.just(Mount()),
+                   st.builds(Mount, yaw_deg=st.floats(-180.0, 180.0), pitch_deg=st.floats(-30.0, 30.0),
+                             roll_deg=st.floats(-20.0, 20.0)))
 cfgs = st.builds(ObstacleConfig, min_distance_cm=st.integers(1, 200), max_distance_cm=st.integers(300, 3000),
                  band_low_m=st.one_of(st.just(0.0), st.floats(-2.0, 0.0)),
                  band_high_m=st.one_of(st.just(0.0), st.floats(1e-3, 2.0)),
@@ -39,10 +42,11 @@ def allowed(out: np.ndarray, cfg: ObstacleConfig) -> bool:
 
 
 @settings(max_examples=300, deadline=None)
-@given(depth=depths, roll=angles_rad, pitch=angles_rad, mount=mounts, cfg=cfgs, kind=kinds, mask=masks)
-def test_any_depth_gives_only_contract_values(depth, roll, pitch, mount, cfg, kind, mask):
-    layout = geometry.make_layout(kind, [(INTR, mount)])
-    out = geometry.obstacle_distances_cm(depth, INTR, mount, roll, pitch, layout, cfg, exclude_mask=mask)
+@given(depth=depths, roll=angles_rad, pitch=angles_rad, mount=mounts, cfg=cfgs, kind=kinds, mask=masks,
+       intr=intrinsics)
+def test_any_depth_gives_only_contract_values(depth, roll, pitch, mount, cfg, kind, mask, intr):
+    layout = geometry.make_layout(kind, [(intr, mount)])
+    out = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg, exclude_mask=mask)
     assert out.dtype == np.uint16 and out.shape == (72,)
     assert allowed(out, cfg), out
     assert not (out == 0).any()
@@ -53,16 +57,17 @@ obstacle_values = st.one_of(st.just(-np.inf), st.floats(0.0009765625, 60.0, widt
 
 @settings(max_examples=300, deadline=None)
 @given(depth=depths, roll=angles_rad, pitch=angles_rad, mount=mounts, cfg=cfgs, kind=kinds, mask=masks,
-       where=hnp.arrays(np.bool_, (H, W)), obstacle=hnp.arrays(np.float32, (H, W), elements=obstacle_values))
+       where=hnp.arrays(np.bool_, (H, W)), obstacle=hnp.arrays(np.float32, (H, W), elements=obstacle_values),
+       intr=intrinsics)
 def test_adding_an_obstacle_never_raises_any_element(depth, roll, pitch, mount, cfg, kind, mask, where,
-                                                     obstacle):
+                                                     obstacle, intr):
     # An obstacle is a surface closer than what was there (or where nothing was seen):
     # new depth = min(old, obstacle) on some pixels; invalid old values (0, negative)
     # stay invalid because they are already smaller.
-    layout = geometry.make_layout(kind, [(INTR, mount)])
-    before = geometry.obstacle_distances_cm(depth, INTR, mount, roll, pitch, layout, cfg, exclude_mask=mask)
+    layout = geometry.make_layout(kind, [(intr, mount)])
+    before = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg, exclude_mask=mask)
     nearer = np.where(where, np.fmin(depth, obstacle), depth).astype(np.float32)
-    after = geometry.obstacle_distances_cm(nearer, INTR, mount, roll, pitch, layout, cfg, exclude_mask=mask)
+    after = geometry.obstacle_distances_cm(nearer, intr, mount, roll, pitch, layout, cfg, exclude_mask=mask)
     assert (after <= before).all(), (before, after)
 
 
