@@ -256,7 +256,8 @@ class _Workspace:
 _LOCK = threading.Lock()
 _CACHE: "OrderedDict[tuple, _Tables]" = OrderedDict()
 _CACHE_SIZE = 4
-_WORK: dict[tuple[int, int], _Workspace] = {}
+_WORK: "OrderedDict[tuple[int, int], _Workspace]" = OrderedDict()   # a few image sizes
+_WORK_SIZE = 3
 _ROWS = COUNT + 2          # row 0: left of the layout, rows 1..72: elements, row 73: right of it
 
 
@@ -373,6 +374,10 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
         w = _WORK.get(z.shape)
         if w is None:
             w = _WORK[z.shape] = _Workspace(z.shape)
+            if len(_WORK) > _WORK_SIZE:          # e.g. evaluation over data sets of many sizes
+                _WORK.popitem(last=False)
+        else:
+            _WORK.move_to_end(z.shape)
         t = _CACHE.get(key)
         builder = None
         if t is None:
