@@ -25,10 +25,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import Config, load_config, parse_override
+from .errors import SourceError
 from .frame import Attitude, DepthFrame, RangeSample
 from .pipeline import Pipeline
 
 UINT16_MAX = 65535
+STAGE_HEALTHY_S = 10.0     # a stage that ran this long before failing restarts with the first backoff
+CAMERA_STALL_S = 1.0       # no frame for this long (and 10 frame periods): close and reopen the camera
 
 
 class SystemdNotifier:
@@ -110,6 +113,7 @@ class Daemon:
         # recorder sees them in, which replay reproduces) serial. on_range has state of its own.
         self._core_lock = threading.Lock()
         self._health = None
+        self._layout_override_logged = False
         self.notifier = notifier or SystemdNotifier(None)
 
     # --- helpers -------------------------------------------------------------------
@@ -136,11 +140,14 @@ class Daemon:
         def loop():
             failures = 0
             while not self._stop.is_set():
+                started_s = time.monotonic()
                 try:
                     body()
                     failures = 0
                 except Exception as exc:  # noqa: BLE001 - a stage fault never ends the daemon
                     self._error(name, exc)
+                    if time.monotonic() - started_s >= STAGE_HEALTHY_S:
+                        failures = 0   # a fault after a good spell starts the backoff afresh
                     self._stop.wait(backoff_s[min(failures, len(backoff_s) - 1)])
                     failures += 1
         t = threading.Thread(target=loop, name=f"companion-{name}", daemon=True)
@@ -153,10 +160,17 @@ class Daemon:
         try:
             src.open()
             self._event("source_open", source=getattr(src, "name", "?"))
+            stall_s = max(CAMERA_STALL_S, 10.0 / self.cfg.camera.fps)
+            last_frame_s = time.monotonic()
             while not self._stop.is_set():
                 frame = src.read(0.1)
                 if frame is not None:
                     self._mailbox.put(frame)
+                    last_frame_s = time.monotonic()
+                elif (time.monotonic() - last_frame_s > stall_s
+                      and not getattr(src, "finished", False)):   # a file source at its end is done
+                    raise SourceError(f"camera '{getattr(src, 'name', '?')}' gave no frame for "
+                                      f"{stall_s:.1f} s: reopening it")
         finally:
             try:
                 src.close()
@@ -170,6 +184,10 @@ class Daemon:
                 continue
             autopilot = self.link.status().autopilot
             self.pipeline.set_autopilot(autopilot)
+            if self.pipeline.layout_overridden and not self._layout_override_logged:
+                self._layout_override_logged = True
+                self._event("layout_override", configured=self.cfg.obstacle.layout, used="px4",
+                            reason="PX4 misreads elements narrower than 5 degrees")
             attitude = self._attitude_at(frame.t_s)
             rng = self._latest_range
             with self._core_lock:
@@ -259,6 +277,10 @@ class Daemon:
 
     def run(self, duration_s: float | None = None, tick_s: float = 0.02, status_every_s: float = 0.5) -> None:
         """Block until ``duration_s`` passes or SIGINT/SIGTERM; the watchdog runs here."""
+        previous_sigterm = None
+        if threading.current_thread() is threading.main_thread():
+            # every command that runs the daemon stops cleanly on SIGTERM (systemd, docker, kill)
+            previous_sigterm = signal.signal(signal.SIGTERM, self.request_stop)
         self.start()
         end = None if duration_s is None else self.clock() + duration_s
         next_status = self.clock()
@@ -274,6 +296,8 @@ class Daemon:
                 self._stop.wait(tick_s)
         finally:
             self.stop()
+            if previous_sigterm is not None:
+                signal.signal(signal.SIGTERM, previous_sigterm)
 
     def request_stop(self, *_args) -> None:
         self._stop.set()

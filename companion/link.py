@@ -69,7 +69,7 @@ os.environ["MAVLINK20"] = "1"  # before any pymavlink import: see the module doc
 from pymavlink.dialects.v20 import all as mavlink2  # noqa: E402
 
 from .config import LinkConfig  # noqa: E402
-from .errors import LinkError  # noqa: E402
+from .errors import ConfigError, LinkError  # noqa: E402
 from .frame import Attitude, RangeSample  # noqa: E402
 
 __all__ = ["MavlinkLink", "LinkStatus", "mavlink2", "open_transport", "new_mav", "parse_url",
@@ -166,6 +166,9 @@ class _UdpTransport:
                 self.sock.bind((host, port))
             else:
                 self.peers = [(socket.gethostbyname(host), port)]
+                # connected: the kernel delivers only the peer's datagrams, and the socket is
+                # bound to the route's address, not to every interface (no open port to others)
+                self.sock.connect(self.peers[0])
         except OSError:
             self.sock.close()
             raise
@@ -238,15 +241,19 @@ def new_mav(sysid: int, compid: int) -> "mavlink2.MAVLink":
     return mav
 
 
+class SigningKeyError(LinkError, ConfigError):
+    """A signing key file that cannot be used (unreadable, not private, wrong size)."""
+
+
 def _load_signing_key(path: str) -> bytes:
     p = Path(path)
     try:
         raw = p.read_bytes()
         mode = p.stat().st_mode
     except OSError as exc:
-        raise LinkError(f"link.signing_key_file '{p}' cannot be read: {exc.strerror}") from exc
+        raise SigningKeyError(f"link.signing_key_file '{p}' cannot be read: {exc.strerror}") from exc
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise LinkError(f"link.signing_key_file '{p}' is readable by others: chmod 600 it")
+        raise SigningKeyError(f"link.signing_key_file '{p}' is readable by others: chmod 600 it")
     text = raw.strip()
     if len(raw) == 32:
         return raw
@@ -254,9 +261,9 @@ def _load_signing_key(path: str) -> bytes:
         try:
             return bytes.fromhex(text.decode("ascii"))
         except ValueError as exc:
-            raise LinkError(f"link.signing_key_file '{p}': 64 characters but not hex") from exc
-    raise LinkError(f"link.signing_key_file '{p}': expected 32 raw bytes or 64 hex characters, "
-                    f"got {len(raw)} bytes")
+            raise SigningKeyError(f"link.signing_key_file '{p}': 64 characters but not hex") from exc
+    raise SigningKeyError(f"link.signing_key_file '{p}': expected 32 raw bytes or 64 hex characters, "
+                          f"got {len(raw)} bytes")
 
 
 # ---------------------------------------------------------------------------
@@ -689,17 +696,22 @@ class MavlinkLink:
                         transport.close()
                         self._transport = None
                 continue
-            if data:
-                self._count("rx_bytes", len(data))
-            try:
-                msgs = self._rx_mav.parse_buffer(data) or []
-            except Exception as exc:  # a parser confused beyond robust mode: start afresh
-                self._count("rx_errors")
-                self._note_error("parse", exc)
-                self._rx_mav.buf, self._rx_mav.buf_index = bytearray(), 0
-                continue
-            for msg in msgs:
-                self._on_msg(msg, self._clock())
+            self._ingest(data)
+
+    def _ingest(self, data: bytes) -> None:
+        """Parse received bytes and handle every message in them. Never raises: bad
+        input is counted in rx_errors (the fuzz tests feed this directly)."""
+        if data:
+            self._count("rx_bytes", len(data))
+        try:
+            msgs = self._rx_mav.parse_buffer(data) or []
+        except Exception as exc:  # a parser confused beyond robust mode: start afresh
+            self._count("rx_errors")
+            self._note_error("parse", exc)
+            self._rx_mav.buf, self._rx_mav.buf_index = bytearray(), 0
+            return
+        for msg in msgs:
+            self._on_msg(msg, self._clock())
 
     def _on_msg(self, msg: Any, now: float) -> None:
         mtype = msg.get_type()
@@ -753,6 +765,9 @@ class MavlinkLink:
         if boot_ms is not None and src[1] == _AUTOPILOT_COMPID:
             self._note_boot_ms(int(boot_ms), now)
         if mtype == "ATTITUDE":
+            if not all(math.isfinite(v) for v in (msg.roll, msg.pitch, msg.yaw)):
+                self._count("rx_errors")   # a NaN attitude would tilt every depth ray into nonsense
+                return None
             t_s = self._map_boot_ms(msg.time_boot_ms, now)
             with self._state_lock:
                 if self._history and t_s <= self._history[-1].t_s:

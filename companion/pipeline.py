@@ -52,8 +52,18 @@ class FrameResult:
     timings_ms: dict = field(default_factory=dict)
 
 
-def _check_frame(frame: DepthFrame, last_t_s: float | None) -> str | None:
-    """Why a frame cannot be used, or None. Bad frames never become 'clear'."""
+# A capture time this far after the processing time is a broken clock: accepted, it would keep
+# the depth "fresh" until then and refuse every real frame before it.
+FUTURE_TOLERANCE_S = 0.05
+
+
+def _check_frame(frame: DepthFrame, last_t_s: float | None, now_s: float | None = None) -> str | None:
+    """Why a frame cannot be used, or None. Bad frames never become 'clear'.
+
+    A frame without one finite depth (all NaN: the lens covered, the SDK failed; all +inf:
+    "everything farther than the camera sees" in ZED terms) is refused: a real scene in the
+    obstacle band always holds something at a finite range (the ground, at least), so an
+    all-inf frame is a failure signature and must not become 72 "free" sectors."""
     d = frame.depth_m
     if not isinstance(d, np.ndarray) or d.ndim != 2:
         return f"depth is not a 2-D array (got {type(d).__name__} {getattr(d, 'shape', '')})"
@@ -66,6 +76,10 @@ def _check_frame(frame: DepthFrame, last_t_s: float | None) -> str | None:
         return "capture time is not finite"
     if last_t_s is not None and frame.t_s <= last_t_s:
         return f"capture time {frame.t_s:.6f} s does not advance (last {last_t_s:.6f} s)"
+    if now_s is not None and frame.t_s > now_s + FUTURE_TOLERANCE_S:
+        return f"capture time {frame.t_s:.6f} s is in the future (now {now_s:.6f} s)"
+    if not np.isfinite(d).any():
+        return "no finite depth in the frame (all NaN/inf: a camera failure, not free space)"
     return None
 
 
@@ -126,7 +140,7 @@ class Pipeline:
                  range_sample: RangeSample | None, now_s: float) -> FrameResult:
         """Process one frame. ``attitude`` is the vehicle's at capture time."""
         self.frames_in += 1
-        reason = _check_frame(frame, self._last_frame_t_s)
+        reason = _check_frame(frame, self._last_frame_t_s, now_s)
         if reason is not None:
             self.frames_refused += 1
             return FrameResult(frame.t_s, None, None, refused=reason)
