@@ -8,15 +8,22 @@ study measured 19.8 %); a laser rangefinder is a physical reference on board. Th
 and the corrected depth is ``(Z_measured - offset_m) / scale``.
 
 Downward laser (``rangefinder.orientation = 'down'``, the study's mounting). The laser range, the
-vehicle attitude and the laser's position give the ground plane (assumed level) in the body frame;
+vehicle attitude and the laser's position give a level ground plane through the laser's spot;
 through the camera mount this becomes a plane ``n . X = d`` in the camera frame, so each pixel whose
 ray points at the ground has a predicted depth ``Z_pred = d / (n . ray)``. Pixels that really see
 the ground have ``Z_measured ~ scale * Z_pred + offset``; obstacles on the floor and walls are always
 *closer* than the ground behind them, holes are NaN. The estimator finds the dominant mode of
-``Z_measured / Z_pred`` (a histogram in log space), then fits scale and offset by iteratively
-reweighted least squares with Tukey weights around it; the offset is only fitted when the ground
-pixels span enough depth, and is bounded. The same prediction gives ``ground_mask``: pixels whose
-corrected depth lies on the predicted ground, for the obstacle stage to ignore.
+``Z_measured / Z_pred`` (a histogram in log space), then fits the scale by iteratively reweighted
+least squares with Tukey weights around it.
+
+Slopes and attitude errors: a pure scale error leaves the *normal* of the camera's measured ground
+unchanged, so the normal is re-fitted from the inlier pixels (in inverse depth, where a plane is
+linear and stereo noise is homoscedastic) and the plane made to pass through the laser's spot
+again; the scale is refitted against it, repeated until the normal settles. A turn under
+``MIN_TILT_UPDATE_DEG`` from level is not taken (a few cm of depth offset mimics half a degree).
+Finally scale and offset are fitted together (the offset only when the ground spans enough depth,
+bounded by ``MAX_OFFSET_M``). The final plane gives ``ground_mask``: pixels whose corrected depth
+lies on it, for the obstacle stage to ignore.
 
 Forward laser (``'forward'``). The beam's hit point, from the laser's position and its range, projects
 to one pixel through the camera mount; the median camera depth in a small window there over the
@@ -55,12 +62,16 @@ STATES = ("fused", "holding", "disagree", "unfused")
 GATE = 0.08                 # relative jump from a confident filtered scale refused as a disagreement
 CONFIDENT = 0.5             # the gate only applies once the filter is this confident
 MAX_OFFSET_M = 0.3          # |offset| bound; a larger constant error is not a "small offset"
-FIT_SAMPLES = 12000         # pixels used by the robust fit (strided subsample)
+FIT_SAMPLES = 4000          # pixels used by the robust fit (strided subsample; plenty for 3 parameters)
 MIN_GROUND_PX = 40          # fewer ground inliers than this: no estimate on this frame
 OFFSET_MIN_SPREAD = 0.35    # fit an offset only when the inliers' Z_pred span (p90-p10)/median >= this
 FORWARD_WINDOW_PX = 3       # half size of the window around the forward beam's pixel
 NEAR_FIELD_MIN_M = 6.0      # ground pixels are used out to max(this, NEAR_FIELD_FACTOR x the nearest)
 NEAR_FIELD_FACTOR = 3.0
+MAX_GROUND_TILT_DEG = 12.0  # a fitted ground tilted more than this from level is not believed
+MIN_TILT_UPDATE_DEG = 0.75  # smaller turns of the ground normal are not applied: a 5 cm depth offset
+                            # mimics a 0.4-0.55 degree tilt (measured), slopes of 1 degree are exact
+REFINE_TILT_DEG = 0.1       # once on a slope, the normal is refined while it still turns by this
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
 
@@ -117,6 +128,42 @@ def predicted_ground_depth(n_cam: np.ndarray, d_m: float, xn: np.ndarray, yn: np
         z = np.float32(d_m) / denom.astype(np.float32)
     z[~(denom > 1e-6)] = np.nan
     return z
+
+
+def laser_hit_camera(range_m: float, laser_pos_b: np.ndarray, mount: Mount) -> np.ndarray:
+    """Where a downward beam of ``range_m`` ends, in the camera frame (metres)."""
+    hit_b = laser_pos_b + range_m * np.array([0.0, 0.0, 1.0])
+    return body_from_camera(mount).T @ (hit_b - np.array([mount.x_m, mount.y_m, mount.z_m]))
+
+
+def _plane_normal(zm: np.ndarray, xs: np.ndarray, ys: np.ndarray, wts: np.ndarray,
+                  offset_m: float) -> np.ndarray | None:
+    """Unit normal of the ground through the camera's own points.
+
+    Fitted in inverse depth, where a plane is linear, ``1/Z = (n . (x, y, 1)) / d``, and stereo noise
+    is homoscedastic (it is disparity noise): a fit on 3D points would be biased by the large noise
+    along the grazing rays. Tukey-refined least squares on the inliers of the scale fit.
+    """
+    sel = wts > 0
+    if np.count_nonzero(sel) < MIN_GROUND_PX:
+        return None
+    z = zm[sel] - offset_m
+    keep = z > 0
+    q = 1.0 / z[keep]
+    a = np.stack([xs[sel][keep], ys[sel][keep], np.ones(q.size)], axis=1)
+    w = np.ones(q.size)
+    v = None
+    for _ in range(4):
+        aw = a * w[:, None]
+        v = np.linalg.lstsq(aw.T @ a, aw.T @ q, rcond=None)[0]
+        r = q - a @ v
+        mad = float(np.median(np.abs(r[w > 0]))) * 1.4826 + 1e-6
+        u = r / (4.685 * mad)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) < MIN_GROUND_PX:
+            return None
+    norm = float(np.linalg.norm(v))
+    return v / norm if norm > 0 and np.all(np.isfinite(v)) else None
 
 
 @dataclass(frozen=True)
@@ -177,6 +224,7 @@ class ScaleFusion:
         self._rays_key = None
         self._rays: tuple[np.ndarray, np.ndarray] | None = None
         self.counts = {s: 0 for s in STATES}
+        self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
@@ -207,10 +255,15 @@ class ScaleFusion:
             problem, roll, pitch = problem or "attitude not finite", 0.0, 0.0
 
         raw, z_pred_full, inliers = None, None, 0
+        self.last_tilt_deg = None
         if problem is None:
             if self.rcfg.orientation == "down":
-                z_pred_full = self._ground_depth(frame.mount, intr, range_m, roll, pitch, h, w)
-                raw = self._fit_ground(depth, z_pred_full)
+                n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, frame.mount)
+                if d_m > 0.0:
+                    hit_c = laser_hit_camera(range_m, self.laser_pos_b, frame.mount)
+                    xn, yn = self._normalised_rays(intr, h, w)
+                    raw, (n_cam, d_m) = self._fit_ground(depth, xn, yn, n_cam, d_m, hit_c)
+                    z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn)
             else:
                 raw = self._fit_forward(depth, frame.mount, intr, range_m)
             if raw is None:
@@ -258,37 +311,81 @@ class ScaleFusion:
             self._rays_key, self._rays = key, (xn, yn)
         return self._rays
 
-    def _ground_depth(self, mount: Mount, intr: Intrinsics, range_m: float, roll: float, pitch: float,
-                      h: int, w: int) -> np.ndarray | None:
-        n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, mount)
-        if not d_m > 0.0:
-            return None
-        xn, yn = self._normalised_rays(intr, h, w)
-        return predicted_ground_depth(n_cam, d_m, xn, yn)
+    def _fit_ground(self, depth: np.ndarray, xn: np.ndarray, yn: np.ndarray, n_cam: np.ndarray, d_m: float,
+                    hit_c: np.ndarray) -> tuple[_Raw | None, tuple[np.ndarray, float]]:
+        """Scale/offset from the ground, and the ground plane used (n_cam, d_m) in the camera frame.
 
-    def _fit_ground(self, depth: np.ndarray, z_pred: np.ndarray | None) -> _Raw | None:
-        if z_pred is None:
-            return None
+        First with the level plane through the laser's spot; then, because a pure scale error leaves
+        the *normal* of the measured ground unchanged, the normal is re-estimated from the camera's own
+        ground points (slopes, attitude errors) and the plane made to pass through the laser's spot
+        again; the scale is refitted against that plane.
+        """
         h, w = depth.shape
         stride = max(1, int(math.sqrt(h * w / FIT_SAMPLES)))
-        zm = depth[::stride, ::stride].ravel()
-        zp = z_pred[::stride, ::stride].ravel()
-        ok = (np.isfinite(zm) & np.isfinite(zp) & (zm > self.min_depth_m) & (zm < self.max_depth_m)
-              & (zp > self.min_depth_m) & (zp < self.max_depth_m))
-        zm, zp = zm[ok].astype(np.float64), zp[ok].astype(np.float64)
-        if zm.size < MIN_GROUND_PX:
+        zm = depth[::stride, ::stride].ravel().astype(np.float64)
+        gx, gy = np.meshgrid(xn[0, ::stride].astype(np.float64), yn[::stride, 0].astype(np.float64))
+        xs, ys = gx.ravel(), gy.ravel()
+        level = (n_cam, d_m)
+        plane = level
+        # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
+        # (measured: offsets at their bound) before the normal has been corrected.
+        first = self._fit_scale(zm, predicted_ground_depth(*plane, xs, ys).astype(np.float64), allow_offset=False)
+        if first is None:
+            return None, level
+        # Turn the plane until the camera's own ground agrees with it (still without an offset, which
+        # would otherwise soak up the rest of a slope), then fit scale and offset against it.
+        best = first
+        for _ in range(4):
+            turned = self._tilted_plane(zm, xs, ys, best[1], 0.0, plane, level, hit_c)
+            if turned is None:
+                break
+            fit = self._fit_scale(zm, predicted_ground_depth(*turned, xs, ys).astype(np.float64),
+                                  allow_offset=False)
+            if fit is None:
+                break
+            plane, best = turned, fit
+        final = self._fit_scale(zm, predicted_ground_depth(*plane, xs, ys).astype(np.float64))
+        if final is not None:
+            best = final
+        self.last_tilt_deg = math.degrees(math.acos(min(1.0, float(plane[0] @ level[0]))))
+        return best[0], plane
+
+    def _tilted_plane(self, zm, xs, ys, wts, offset_m, plane, level, hit_c):
+        """The ground re-fitted from the camera's points through the laser's spot, or None to keep
+        ``plane`` (turn too small to be told from a depth offset, implausible tilt, or no fit)."""
+        n_fit = _plane_normal(zm, xs, ys, wts, offset_m)
+        if n_fit is None:
+            return None
+        if n_fit @ level[0] < 0:
+            n_fit = -n_fit
+        if math.degrees(math.acos(min(1.0, float(n_fit @ level[0])))) > MAX_GROUND_TILT_DEG:
+            return None                       # not a ground we believe in: keep the level model
+        # Leaving the level model needs a clear slope; once on one, refine in small steps.
+        min_turn = MIN_TILT_UPDATE_DEG if plane is level else REFINE_TILT_DEG
+        if math.degrees(math.acos(min(1.0, float(n_fit @ plane[0])))) < min_turn:
+            return None
+        d_m = float(n_fit @ hit_c)
+        return (n_fit, d_m) if d_m > 0.0 else None
+
+    def _fit_scale(self, zm_all: np.ndarray, zp_all: np.ndarray,
+                   allow_offset: bool = True) -> tuple[_Raw, np.ndarray] | None:
+        """Robust fit of zm = scale * zp + offset on the ground candidates; (raw, weights over all)."""
+        ok = (np.isfinite(zm_all) & np.isfinite(zp_all) & (zm_all > self.min_depth_m)
+              & (zm_all < self.max_depth_m) & (zp_all > self.min_depth_m) & (zp_all < self.max_depth_m))
+        if np.count_nonzero(ok) < MIN_GROUND_PX:
             return None
         # Far ground is noisy (sigma ~ Z^2) and mixes with the bases of walls: keep the near field.
-        near = zp <= max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(zp)))
-        zm, zp = zm[near], zp[near]
+        ok &= zp_all <= max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(zp_all[ok])))
+        band = math.log(1.0 + self.cfg.max_scale_error) + 0.05
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lr_all = np.log(zm_all / zp_all)
+        ok &= np.abs(lr_all) <= band
+        idx = np.flatnonzero(ok)
+        if idx.size < MIN_GROUND_PX:
+            return None
+        zm, zp, lr = zm_all[idx], zp_all[idx], lr_all[idx]
         # Stereo noise grows with Z^2: weight far pixels down (sigma ~ Z^2, floored at 1 m).
         sig = np.maximum(zp, 1.0) ** 2
-        lr = np.log(zm / zp)
-        band = math.log(1.0 + self.cfg.max_scale_error) + 0.05
-        keep = np.abs(lr) <= band
-        if keep.sum() < MIN_GROUND_PX:
-            return None
-        zm, zp, sig, lr = zm[keep], zp[keep], sig[keep], lr[keep]
         # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
         bins = np.arange(-band, band + 0.005, 0.005)
         hist, edges = np.histogram(lr, bins=bins, weights=1.0 / sig)
@@ -297,11 +394,12 @@ class ScaleFusion:
         scale = math.exp(0.5 * (edges[k] + edges[k + 1]))
         offset = 0.0
         spread_px = (np.percentile(zp, 90) - np.percentile(zp, 10)) / max(np.median(zp), 1e-6)
-        fit_offset = spread_px >= OFFSET_MIN_SPREAD
+        fit_offset = allow_offset and spread_px >= OFFSET_MIN_SPREAD
         # IRLS, Tukey biweight on residuals normalised by the Z^2 noise model and a robust sigma.
         s_n = 0.03
         wts = np.ones_like(zm)
         for _ in range(8):
+            prev = (scale, offset)
             r = (zm - (scale * zp + offset)) / sig
             mad = float(np.median(np.abs(r[wts > 0]))) if np.any(wts > 0) else 0.0
             s_n = max(1.4826 * mad, 0.004)
@@ -322,11 +420,15 @@ class ScaleFusion:
                 scale = float(np.sum(wts * zp * zm) / np.sum(wts * zp * zp))
             if not (math.isfinite(scale) and scale > 0):
                 return None
+            if abs(scale - prev[0]) < 1e-5 * scale and abs(offset - prev[1]) < 1e-5:
+                break
         inl = int(np.count_nonzero(wts))
         # Quality: enough inliers, and a tight fit (s_n is the residual scale per metre^2 of depth).
         n_q = min(1.0, inl / 400.0)
         spread_q = min(1.0, max(0.2, 0.02 / s_n))
-        return _Raw(scale, offset, max(0.05, n_q * spread_q), inl)
+        full = np.zeros_like(zm_all)
+        full[idx] = wts
+        return _Raw(scale, offset, max(0.05, n_q * spread_q), inl), full
 
     def _fit_forward(self, depth: np.ndarray, mount: Mount, intr: Intrinsics, range_m: float) -> _Raw | None:
         hit_b = self.laser_pos_b + range_m * np.array([1.0, 0.0, 0.0])
@@ -417,4 +519,4 @@ class ScaleFusion:
 
 
 __all__ = ["ScaleFusion", "FusionResult", "STATES", "body_from_camera", "level_from_body",
-           "ground_plane_camera", "predicted_ground_depth"]
+           "ground_plane_camera", "predicted_ground_depth", "laser_hit_camera"]

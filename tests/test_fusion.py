@@ -30,13 +30,16 @@ class World:
 
     wall_x_m: float = 12.0
     boxes: list = field(default_factory=lambda: [(4.0, 5.0, -0.6, 0.4, 0.7)])
+    floor_slope_deg: float = 0.0        # the floor rises ahead by this angle (boxes stand on z = 0)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Ray parameter t of the first hit (dirs N x 3, any length), inf when nothing is hit."""
         t = np.full(dirs.shape[0], np.inf)
+        n = np.array([math.tan(math.radians(self.floor_slope_deg)), 0.0, 1.0])
         with np.errstate(divide="ignore", invalid="ignore"):
-            tf = -origin[2] / dirs[:, 2]
-            t = np.where((dirs[:, 2] > 0) & (tf > 0), tf, t)
+            nd = dirs @ n
+            tf = -(origin @ n) / nd
+            t = np.where((nd > 0) & (tf > 0), tf, t)
             tw = (self.wall_x_m - origin[0]) / dirs[:, 0]
             t = np.where((dirs[:, 0] > 0) & (tw > 0) & (tw < t), tw, t)
             for x0, x1, y0, y1, hgt in self.boxes:
@@ -103,7 +106,7 @@ def flight(t_s: float):
 def run_flight(scale, offset_m, *, seconds=3.0, fps=30.0, laser_hz=50.0, mount=Mount(pitch_deg=-10.0, x_m=0.1),
                rcfg=RangefinderConfig(), fcfg=FusionConfig(), laser_ok=lambda t: True, seed=1,
                world_fn=lambda t: World(12.0 - 1.5 * t, [(5.0 - 1.5 * t, 6.0 - 1.5 * t, -0.6, 0.4, 0.7)]),
-               intr=HALF):
+               intr=HALF, attitude_error_rad=(0.0, 0.0)):
     """Fly; yield per frame (t_s, fused FusionResult, z_true, unfused depth)."""
     rng = np.random.default_rng(seed)
     fusion = ScaleFusion(fcfg, rcfg, CameraConfig())
@@ -122,7 +125,8 @@ def run_flight(scale, offset_m, *, seconds=3.0, fps=30.0, laser_hz=50.0, mount=M
         z = true_depth(world_fn(t), intr, mount, alt, roll, pitch)
         cam = camera_depth(z, scale, offset_m, rng, intr=intr)
         frame = DepthFrame(t, cam, intr, mount, "test", i)
-        res = fusion.update(frame, sample, Attitude(t, roll, pitch), t + 0.01)
+        reported = Attitude(t, roll + attitude_error_rad[0], pitch + attitude_error_rad[1])
+        res = fusion.update(frame, sample, reported, t + 0.01)
         out.append((t, res, z, cam))
     return out
 
@@ -177,6 +181,25 @@ def test_fused_depth_within_2_percent_within_2_s(scale, offset_m):
     assert scale_error(cam, z) > 0.08                         # the camera alone is far off
     assert res.scale == pytest.approx(scale, abs=0.01) and res.offset_m == pytest.approx(offset_m, abs=0.02)
     assert median_rel_error(res.frame.depth_m, z) < 0.5 * median_rel_error(cam, z)
+
+
+@pytest.mark.parametrize("slope_deg", [-6.0, 4.0, 10.0])
+def test_sloped_ground_is_fitted_not_assumed_level(slope_deg):
+    # The laser measures the spot below; the camera sees ground that rises (or falls) ahead. Assuming
+    # level ground here was measured 14 % (4 deg) to 31 % (10 deg) wrong, and a disagreement at -6 deg;
+    # the normal is fitted from the camera's own points, which a pure scale error leaves unchanged.
+    world = lambda t: World(1e6, [(5.0 - 1.5 * t, 6.0 - 1.5 * t, -0.6, 0.4, 0.7)], slope_deg)
+    results = run_flight(1.15, 0.0, seconds=0.7, world_fn=world)
+    t, res, z, cam = results[-1]
+    assert res.state == "fused"
+    assert scale_error(res.frame.depth_m, z) < 0.02
+    assert res.scale == pytest.approx(1.15, abs=0.015)
+
+
+def test_attitude_error_of_two_degrees_is_absorbed_by_the_ground_fit():
+    results = run_flight(1.2, 0.0, seconds=0.7, attitude_error_rad=(math.radians(1.0), math.radians(-2.0)))
+    t, res, z, cam = results[-1]
+    assert res.state == "fused" and scale_error(res.frame.depth_m, z) < 0.02
 
 
 def test_forward_laser_gives_the_ratio_at_the_beam_pixel():
