@@ -358,6 +358,7 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
     cfg: min/max distance (cm), height band (m), min_points.
     exclude_mask: optional bool HxW, True = drop the pixel (e.g. ground from fusion).
     Returns uint16[72]: values in [min, max] ∪ {max + 1, 65535}.
+    Safe to call from several threads (calls are serialised: they share scratch arrays).
 
     Example::
 
