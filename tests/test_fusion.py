@@ -323,7 +323,9 @@ def test_dropouts_and_nan_never_crash_never_worse_than_unfused(scale, faults, na
         assert 0.0 <= res.confidence <= 1.0 and math.isfinite(res.scale)
         np.testing.assert_array_equal(np.isnan(out), np.isnan(cam))       # unknown stays unknown
         np.testing.assert_array_equal(np.isposinf(out), np.isposinf(cam))
-        ok = np.isfinite(cam) & np.isfinite(z)
+        # Judge within 10 m: beyond, the camera's 20 m cut-off truncates the noisy far depths and the
+        # median ratio of the raw depth is biased towards 1 whatever its scale.
+        ok = np.isfinite(cam) & np.isfinite(z) & (z < 10.0)
         if ok.sum() >= 10:
             fused_err = abs(float(np.median(out[ok] / z[ok])) - 1.0)
             raw_err = abs(float(np.median(cam[ok] / z[ok])) - 1.0)
