@@ -682,7 +682,7 @@ class MavlinkLink:
                     continue
                 with self._io_lock:
                     self._transport = new
-                self._rx_mav.buf, self._rx_mav.buf_index = bytearray(), 0
+                self._reset_parser()
                 self._count("reconnects")
                 backoff = _BACKOFF_FIRST_S
                 continue
@@ -696,20 +696,35 @@ class MavlinkLink:
                         transport.close()
                         self._transport = None
                 continue
-            self._ingest(data)
+            self._ingest(data, datagram=self._kind in ("udpin", "udpout"))
 
-    def _ingest(self, data: bytes) -> None:
+    def _reset_parser(self) -> None:
+        """Forget any partial packet (all of the parser's framing state)."""
+        mav = self._rx_mav
+        mav.buf, mav.buf_index = bytearray(), 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+
+    def _ingest(self, data: bytes, datagram: bool = False) -> None:
         """Parse received bytes and handle every message in them. Never raises: bad
-        input is counted in rx_errors (the fuzz tests feed this directly)."""
-        if data:
-            self._count("rx_bytes", len(data))
+        input is counted in rx_errors (the fuzz tests feed this directly).
+
+        ``datagram``: ``data`` is one whole UDP datagram. No packet spans two datagrams,
+        so a partial packet left at its end is dropped (and counted) rather than allowed
+        to swallow the start of the next datagram."""
+        if not data:
+            return
+        self._count("rx_bytes", len(data))
         try:
             msgs = self._rx_mav.parse_buffer(data) or []
         except Exception as exc:  # a parser confused beyond robust mode: start afresh
             self._count("rx_errors")
             self._note_error("parse", exc)
-            self._rx_mav.buf, self._rx_mav.buf_index = bytearray(), 0
+            self._reset_parser()
             return
+        if datagram and len(self._rx_mav.buf) > self._rx_mav.buf_index:
+            self._count("rx_errors")
+            self._reset_parser()
         for msg in msgs:
             self._on_msg(msg, self._clock())
 
