@@ -102,6 +102,9 @@ class EnhancerConfig:
     confidence_min: float = setting(0.5, "enhanced pixels with a confidence below this are returned as NaN "
                                          "(unknown)", lo=0.0, hi=1.0)
     temporal_frames: int = setting(5, "frames the temporal filter looks back over", lo=2, hi=30)
+    backend: str = setting("auto", "learned-model inference: auto = the fastest that matches fp32 within 1 cm "
+                                   "(measured at start-up); eager, folded or mixed to force one "
+                                   "(docs/performance.md)", choices=("auto", "eager", "folded", "mixed"))
 
 
 @dataclass(frozen=True)
