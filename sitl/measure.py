@@ -109,6 +109,7 @@ def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3
     st = VehicleState(0.0, (0.5, 0.0, -1.2))
     cam.capture(st, 0.0, lux, rng)                          # warm caches
     parts = {"render_ms": [], "sensor_ms": [], "sgbm_ms": [], "total_ms": []}
+    cpu0 = time.process_time()
     for i in range(repeats):
         st = VehicleState(0.0, (0.5 + 0.05 * i, 0.1, -1.2), yaw_rad=0.02 * i)
         t0 = time.perf_counter()
@@ -120,7 +121,9 @@ def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3
         t3 = time.perf_counter()
         for k, v in (("render_ms", t1 - t0), ("sensor_ms", t2 - t1), ("sgbm_ms", t3 - t2), ("total_ms", t3 - t0)):
             parts[k].append(v * 1000)
+    cpu_ms = (time.process_time() - cpu0) * 1000 / repeats   # all threads; not inflated by others' load
     out = {k: round(statistics.median(v), 1) for k, v in parts.items()}
+    out["cpu_ms_per_frame"] = round(cpu_ms, 1)
     out["total_ms_iqr"] = [round(float(np.percentile(parts["total_ms"], q)), 1) for q in (25, 75)]
     out["fps"] = round(1000.0 / out["total_ms"], 2)
     out.update({"resolution": resolution, "scene": scene, "lux": lux, "repeats": repeats})

@@ -190,21 +190,22 @@ def cast(scene: Scene, origin: np.ndarray, dirs: "np.ndarray | CameraRays") -> t
     return t_best, ids
 
 
-def surface_coords(prim, points: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(u_m, v_m, |cos incidence|) at hit points (N, 3) of one primitive."""
-    dn = dirs / np.sqrt(np.einsum("ij,ij->i", dirs, dirs))[:, None]
+def surface_coords(prim, points: np.ndarray, dirs: np.ndarray, inv_norm: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u_m, v_m, |cos incidence|) at hit points (N, 3) of one primitive; ``inv_norm`` = 1 / |dirs|."""
+    if inv_norm is None:
+        inv_norm = 1.0 / np.sqrt(np.einsum("ij,ij->i", dirs, dirs))
     if isinstance(prim, Plane):
         rel = points - prim.point.astype(np.float32)
-        return _dot(rel, prim.axis_u), _dot(rel, prim.axis_v), np.abs(_dot(dn, prim.normal))
+        return _dot(rel, prim.axis_u), _dot(rel, prim.axis_v), np.abs(_dot(dirs, prim.normal)) * inv_norm
     if isinstance(prim, Box):
         rot = prim.rot.astype(np.float32)
         pl = _mat(points - prim.center.astype(np.float32), rot)   # box frame
         face = np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
         u = np.where(face == 0, pl[:, 1], pl[:, 0])
         v = np.where(face == 2, pl[:, 1] + 2 * prim.half[1], pl[:, 2])  # offset so faces differ
-        normal_l = np.zeros_like(pl)
-        normal_l[np.arange(len(pl)), face] = 1.0
-        cos = np.abs(np.sum(_mat(dn, rot) * normal_l, axis=1))
+        dl = _mat(dirs, rot)
+        cos = np.abs(dl[np.arange(len(dl)), face]) * inv_norm
         return u, v, cos
     rel_x = points[:, 0] - np.float32(prim.center[0])
     rel_y = points[:, 1] - np.float32(prim.center[1])
@@ -215,16 +216,19 @@ def surface_coords(prim, points: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarr
     u = np.where(side, np.arctan2(rel_y, rel_x) * prim.radius, rel_x)
     v = np.where(side, points[:, 2], rel_y)
     with np.errstate(divide="ignore", invalid="ignore"):
-        cos_side = np.abs(dn[:, 0] * rel_x + dn[:, 1] * rel_y) / np.maximum(r, 1e-9)
-    cos = np.where(side, cos_side, np.abs(dn[:, 2]))
+        cos_side = np.abs(dirs[:, 0] * rel_x + dirs[:, 1] * rel_y) / np.maximum(r, 1e-9)
+    cos = np.where(side, cos_side, np.abs(dirs[:, 2])) * inv_norm
     return u, v, cos
 
 
 def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids: np.ndarray,
-          pixel_rad: float) -> np.ndarray:
-    """Albedo (float32 (N,) in [0, 1]) seen along each ray; ``pixel_rad`` = angular pixel size (1/fx)."""
+          pixel_rad: float, norm: np.ndarray | None = None) -> np.ndarray:
+    """Albedo (float32 (N,) in [0, 1]) seen along each ray; ``pixel_rad`` = angular pixel size (1/fx);
+    ``norm`` = |dirs| per ray if known."""
     o = np.asarray(origin, np.float32).reshape(3)
     out = np.full(t.shape, scene.background, np.float32)
+    if norm is None:
+        norm = np.sqrt(np.einsum("ij,ij->i", dirs, dirs))
     order = np.argsort(ids, kind="stable")                 # group rays by surface, one sort
     bounds = np.searchsorted(ids[order], np.arange(-1, len(scene.primitives) + 1))
     for k, prim in enumerate(scene.primitives):
@@ -232,11 +236,12 @@ def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids
         if sel.size == 0:
             continue
         d = dirs[sel]
-        pts = o + t[sel, None] * d
-        u, v, cos = surface_coords(prim, pts, d)
-        rng_m = t[sel] * np.sqrt(np.einsum("ij,ij->i", d, d))
-        footprint = rng_m * np.float32(pixel_rad) / np.maximum(cos, np.float32(0.1))
-        pattern = prim.texture.sample(u.astype(np.float32), v.astype(np.float32), footprint.astype(np.float32))
+        ts = t[sel]
+        pts = o + ts[:, None] * d
+        nrm = norm[sel]
+        u, v, cos = surface_coords(prim, pts, d, 1.0 / nrm)
+        footprint = (ts * nrm) * np.float32(pixel_rad) / np.maximum(cos, np.float32(0.1))
+        pattern = prim.texture.sample(u, v, footprint)
         out[sel] = np.clip(prim.reflectance * (1.0 + prim.texture.contrast * pattern), 0.0, 1.0)
     return out
 
@@ -246,6 +251,6 @@ def render(scene: Scene, intr: Intrinsics, world_from_cam: np.ndarray, cam_pos: 
     """Exact depth Z (float32 HxW, +inf = nothing hit), albedo (float32 HxW), surface ids (int16 HxW)."""
     rays = CameraRays(intr, world_from_cam)
     t, ids = cast(scene, cam_pos, rays)
-    albedo = shade(scene, cam_pos, rays.dirs, t, ids, 1.0 / intr.fx)
+    albedo = shade(scene, cam_pos, rays.dirs, t, ids, 1.0 / intr.fx, np.sqrt(rays.norm2()))
     shape = (intr.height, intr.width)
     return t.reshape(shape), albedo.reshape(shape), ids.reshape(shape)
