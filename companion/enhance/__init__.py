@@ -75,6 +75,9 @@ class LearnedEnhancer:
         else:
             self.meta = {}
         self.model = model.to(self.device).eval()
+        # The fastest backend whose depth matches this fp32 model within 1 cm (measured; logged).
+        from .fast import accelerate
+        self.backend = accelerate(arch, self.model, self.device, self.cfg.backend)
         self._torch = torch
 
     def reset(self) -> None:
@@ -99,7 +102,7 @@ class LearnedEnhancer:
                               "does not provide them (choose another enhancer.name)")
         with torch.inference_mode():
             inputs = to_inputs(self.name, depth_t, left, right)
-            depth, conf = to_depth(self.name, self.model(*inputs), inputs)
+            depth, conf = to_depth(self.name, self.backend(*inputs), inputs)
         return finish(frame, depth[0, 0].float().cpu().numpy(), conf[0, 0].float().cpu().numpy(), self.cfg)
 
 
