@@ -127,6 +127,8 @@ class _Link:
         self.next_hb_s = -math.inf
 
     def send(self, name: str, kwargs: dict, deliver_s: float) -> None:
+        if name == "OBSTACLE_DISTANCE" and all(int(d) == 65535 for d in kwargs["distances"]):
+            self.sent["OBSTACLE_DISTANCE_all_unknown"] += 1      # the staleness announcement
         msg = getattr(self.tx, f"{name.lower()}_encode")(**kwargs)
         self.queue.append((deliver_s, msg.pack(self.tx)))
         self.sent[name] += 1

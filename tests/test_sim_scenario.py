@@ -36,6 +36,18 @@ def test_blind_camera_outcome_depends_on_the_autopilot():
     assert px4["violations"] == []
 
 
+def test_camera_and_laser_dropout_mid_flight():
+    # Camera out 1.0-1.8 s, laser out 2.5-4.0 s: the core must announce the stale depth once
+    # (all unknown), never resend stale data as fresh, and the flight still ends short of the wall.
+    out = run_scenario("dropout", light_lux=30.0, seed=2, resolution="320x180", start_distance_m=9.0,
+                       duration_s=6.0)
+    assert out["messages_sent"].get("OBSTACLE_DISTANCE_all_unknown", 0) >= 1
+    assert out["violations"] == [] and not out["collided"]
+    assert out["min_target_clearance_m"] > 1.5
+    # 15 Hz for 6 s minus the 0.8 s outage.
+    assert 70 <= out["frames"] <= 80
+
+
 def test_unknown_scenario_and_bad_light_are_refused():
     assert set(SCENARIO_NAMES) == {"approach-wall", "corridor", "screen", "dropout"}
     with pytest.raises(ConfigError, match="scenario"):
