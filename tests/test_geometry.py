@@ -435,3 +435,66 @@ def test_an_exactly_level_ray_is_not_dropped():
     depth[180, 318:322] = 5.0
     got = geometry.obstacle_distances_cm(depth, intr, Mount(), 0.0, 0.0, layout, cfg)
     assert got[35] == 500 and got[36] == 500
+
+
+# --- against a slow, plain float64 reference --------------------------------------------------
+def _rot(yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+    """Rz(yaw) Ry(pitch) Rx(roll), FRD, written out from the conventions in companion/frame.py."""
+    y, p, r = (math.radians(v) for v in (yaw_deg, pitch_deg, roll_deg))
+    rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    return rz @ ry @ rx
+
+
+def reference_distances(depth, intr, mount, roll, pitch, layout, cfg):
+    """Per pixel, in float64, exactly as docs/geometry.md describes; minimum by np.minimum.at."""
+    a, b = pixel_ab(intr)
+    m = _rot(0.0, math.degrees(pitch), math.degrees(roll)) @ _rot(mount.yaw_deg, mount.pitch_deg,
+                                                                  mount.roll_deg)
+    dx, dy, dz = (m[i, 0] + m[i, 1] * a + m[i, 2] * b for i in range(3))
+    z = depth.astype(np.float64)
+    k = np.hypot(dx, dy)
+    hi_m = (cfg.max_distance_cm + 1) / 100.0
+    with np.errstate(invalid="ignore", over="ignore"):
+        r_cm = z * k * 100.0
+        h = -z * dz
+        obstacle = (z > 0) & (np.floor(r_cm) <= cfg.max_distance_cm) & (h >= cfg.band_low_m) & (
+            h <= cfg.band_high_m)
+        h_at_max = -dz / k * hi_m                          # the ray's height at range max + 1
+        free = (z > 0) & (np.floor(r_cm) > cfg.max_distance_cm) & (h_at_max >= cfg.band_low_m) & (
+            h_at_max <= cfg.band_high_m)
+        close = z == -np.inf
+    value = np.where(close, cfg.min_distance_cm,
+                     np.where(free, cfg.max_distance_cm + 1,
+                              np.maximum(np.floor(np.nan_to_num(r_cm, nan=0, posinf=0, neginf=0)),
+                                         cfg.min_distance_cm)))
+    taken = obstacle | free | close
+    element = layout.element_of(np.degrees(np.arctan2(dy, dx)))
+    taken &= element >= 0
+    mins = np.full(72, np.inf)
+    np.minimum.at(mins, element[taken], value[taken])
+    counts = np.bincount(element[taken], minlength=72)
+    return np.where(counts >= cfg.min_points, mins, UNKNOWN).astype(np.int64)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_geometry_matches_the_plain_reference(seed):
+    rng = np.random.default_rng(seed)
+    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)          # small: the reference is slow
+    mount = Mount(yaw_deg=float(rng.uniform(-60, 60)), pitch_deg=float(rng.uniform(-20, 20)),
+                  roll_deg=float(rng.uniform(-10, 10)))
+    roll, pitch = float(rng.uniform(-0.3, 0.3)), float(rng.uniform(-0.4, 0.2))
+    cfg = ObstacleConfig(min_points=int(rng.integers(1, 8)))
+    depth = rng.uniform(0.1, 30.0, (90, 160))                      # near, in-range and beyond max
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    depth[rng.random(depth.shape) < 0.03] = np.inf
+    depth[rng.random(depth.shape) < 0.01] = -np.inf
+    depth[rng.random(depth.shape) < 0.01] = 0.0
+    for kind in ("fov", "px4"):
+        layout = geometry.make_layout(kind, [(intr, mount)])
+        fast = geometry.obstacle_distances_cm(depth.astype(np.float32), intr, mount, roll, pitch, layout, cfg)
+        ref = reference_distances(depth.astype(np.float32), intr, mount, roll, pitch, layout, cfg)
+        assert np.array_equal(fast == UNKNOWN, ref == UNKNOWN), (kind, fast, ref)
+        assert np.array_equal(fast == FREE, ref == FREE), (kind, fast, ref)
+        assert np.abs(fast.astype(np.int64) - ref).max() <= 1, (kind, fast, ref)
