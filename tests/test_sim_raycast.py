@@ -115,3 +115,19 @@ def test_mount_offset_moves_the_camera():
     cam2 = StereoCamera(scene, SMALL, Mount(pitch_deg=10.0))
     truth2, *_ = cam2.render(VehicleState(0.0, (0.0, 0.0, -1.0)))
     assert truth2[45, 80] == pytest.approx(5.0 / math.cos(math.radians(10)), rel=1e-3)
+
+
+def test_real_image_texture_and_capture_determinism():
+    path = "/work/shared/data/middlebury2014/Teddy/im0.png"
+    scene = _scene({"kind": "plane", "point": [3, 0, -1], "normal": [-1, 0, 0], "extent": [4, 3],
+                    "reflectance": 0.5, "texture": {"kind": "image", "path": path, "size_m": 4.0, "contrast": 1.0}})
+    cam = StereoCamera(scene, SMALL)
+    state = VehicleState(0.0, (0.0, 0.0, -1.0))
+    _, albedo, _, ids = cam.render(state)
+    assert (ids == 0).mean() > 0.9
+    assert albedo[ids == 0].std() > 0.05                    # the image's structure is on the wall
+    a = cam.capture(state, 1.0, 5.0, np.random.default_rng(42))
+    b = cam.capture(state, 1.0, 5.0, np.random.default_rng(42))
+    c = cam.capture(state, 1.0, 5.0, np.random.default_rng(43))
+    assert np.array_equal(a.depth_m, b.depth_m, equal_nan=True) and np.array_equal(a.left_grey, b.left_grey)
+    assert not np.array_equal(a.left_grey, c.left_grey)

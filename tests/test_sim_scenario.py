@@ -54,3 +54,11 @@ def test_unknown_scenario_and_bad_light_are_refused():
         run_scenario("loop-the-loop")
     with pytest.raises(ConfigError, match="light"):
         run_scenario("approach-wall", light_lux=-1.0)
+
+
+def test_scenario_is_deterministic_for_a_seed():
+    kw = dict(light_lux=10.0, seed=5, resolution="160x90", start_distance_m=5.0, duration_s=1.5)
+    a, b = run_scenario("approach-wall", **kw), run_scenario("approach-wall", **kw)
+    for d in (a, b):
+        d.pop("wall_time_s")
+    assert a == b
