@@ -32,7 +32,8 @@ Scene file (TOML; JSON with the same keys also works)::
     z_bottom = 0
 
 Texture kinds: ``noise`` (1/f^beta, seed, beta), ``checker``, ``bricks``, ``stripes``, ``flat``,
-``image`` (``path`` to a real 8-bit image, e.g. one from ../shared/data, tiled ``size_m`` wide).
+``image`` (``path`` to a real 8-bit image, e.g. one from ../shared/data, tiled ``size_m`` wide; a
+relative path is relative to the scene file).
 """
 
 from __future__ import annotations
@@ -93,7 +94,7 @@ def _remap_wrap(tile: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return res.reshape(-1)[:n]
 
 
-def _pattern(spec: dict, where: str) -> np.ndarray:
+def _pattern(spec: dict, where: str, base_dir: Path | None = None) -> np.ndarray:
     kind = spec.get("kind", "noise")
     n = TEX_PX
     yy, xx = np.mgrid[0:n, 0:n].astype(np.float32) / n
@@ -127,7 +128,10 @@ def _pattern(spec: dict, where: str) -> np.ndarray:
         path = spec.get("path")
         if not path:
             raise DataError(f"{where}: texture kind 'image' needs a 'path'")
-        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        p = Path(path)
+        if not p.is_absolute() and base_dir is not None:
+            p = base_dir / p                       # relative to the scene file
+        img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise DataError(f"{where}: texture image '{path}' cannot be read")
         g = cv2.resize(img, (n, n), interpolation=cv2.INTER_AREA).astype(np.float32)
@@ -135,12 +139,12 @@ def _pattern(spec: dict, where: str) -> np.ndarray:
     raise DataError(f"{where}: texture kind {kind!r} unknown (noise, checker, stripes, bricks, flat, image)")
 
 
-def make_texture(spec: dict | None, where: str = "texture") -> Texture:
+def make_texture(spec: dict | None, where: str = "texture", base_dir: Path | None = None) -> Texture:
     spec = dict(spec or {"kind": "flat"})
     size_m = float(spec.get("size_m", 1.0))
     if not size_m > 0:
         raise DataError(f"{where}: size_m = {size_m}: must be > 0")
-    base = np.clip(_pattern(spec, where), -1.0, 1.0).astype(np.float32)
+    base = np.clip(_pattern(spec, where, base_dir), -1.0, 1.0).astype(np.float32)
     levels = [base]
     for k in range(1, MIP_LEVELS):
         sigma = 0.5 * 2 ** k
@@ -206,14 +210,14 @@ def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
-def make_primitive(d: dict, index: int) -> Primitive:
+def make_primitive(d: dict, index: int, base_dir: Path | None = None) -> Primitive:
     kind = d.get("kind")
     name = str(d.get("name", f"{kind}{index}"))
     where = f"primitive {index} ({name})"
     refl = float(d.get("reflectance", 0.5))
     if not 0.0 <= refl <= 1.0:
         raise DataError(f"{where}: reflectance = {refl}: must be from 0 to 1")
-    tex = make_texture(d.get("texture"), f"{where} texture")
+    tex = make_texture(d.get("texture"), f"{where} texture", base_dir)
     if kind == "plane":
         n = _vec(d, "normal", 3, where)
         if np.linalg.norm(n) < 1e-9:
@@ -254,12 +258,13 @@ class Scene:
         raise DataError(f"scene '{self.name}' has no primitive named {name!r}")
 
 
-def scene_from_dict(data: dict, source: str = "<dict>") -> Scene:
+def scene_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None = None) -> Scene:
+    """Build a scene from a dict with the file's keys; relative image paths resolve against ``base_dir``."""
     prims = data.get("primitive")
     if not isinstance(prims, list) or not prims:
         raise DataError(f"scene {source}: needs a non-empty [[primitive]] list")
     try:
-        built = [make_primitive(p, i) for i, p in enumerate(prims)]
+        built = [make_primitive(p, i, base_dir) for i, p in enumerate(prims)]
     except DataError as exc:
         raise DataError(f"scene {source}: {exc}") from exc
     return Scene(str(data.get("name", Path(source).stem)), built, float(data.get("background", 0.02)), source)
@@ -276,7 +281,7 @@ def load_scene(path: str | Path) -> Scene:
         data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
         raise DataError(f"scene file '{p}' is not valid {p.suffix[1:].upper()}: {exc}") from exc
-    return scene_from_dict(data, str(p))
+    return scene_from_dict(data, str(p), p.resolve().parent)
 
 
 def builtin_names() -> list[str]:

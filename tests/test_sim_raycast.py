@@ -131,3 +131,21 @@ def test_real_image_texture_and_capture_determinism():
     c = cam.capture(state, 1.0, 5.0, np.random.default_rng(43))
     assert np.array_equal(a.depth_m, b.depth_m, equal_nan=True) and np.array_equal(a.left_grey, b.left_grey)
     assert not np.array_equal(a.left_grey, c.left_grey)
+
+
+def test_scene_files_json_and_toml(tmp_path):
+    import json
+
+    from sitl.scene import load_scene
+    j = tmp_path / "s.json"
+    j.write_text(json.dumps({"name": "j", "primitive": [
+        {"kind": "box", "center": [4, 0, -1], "size": [1, 1, 1], "texture": {"kind": "image", "path": "missing.png"}}]}))
+    with pytest.raises(DataError, match="missing.png"):
+        load_scene(j)
+    t = tmp_path / "s.toml"
+    t.write_text('name = "t"\n[[primitive]]\nkind = "plane"\npoint = [2, 0, 0]\nnormal = [-1, 0, 0]\n')
+    s = load_scene(t)
+    assert s.name == "t" and cast(s, np.zeros(3), np.array([[1, 0, 0]], np.float32))[0][0] == pytest.approx(2.0)
+    (tmp_path / "bad.toml").write_text("[[primitive]\n")
+    with pytest.raises(DataError, match="not valid TOML"):
+        load_scene(tmp_path / "bad.toml")
