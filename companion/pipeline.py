@@ -32,11 +32,10 @@ from . import geometry, messages
 from .config import Config
 from .frame import Attitude, DepthFrame, RangeSample
 
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_STATE_CRITICAL = 5
+from .messages import MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_STANDBY  # noqa: F401 (re-export)
 
 UINT16_MAX = 65535
+RANGE_LOST_S = 0.5   # the autopilots' own rangefinder timeout
 
 
 @dataclass(frozen=True)
@@ -72,8 +71,8 @@ def _check_frame(frame: DepthFrame, last_t_s: float | None, now_s: float | None 
     if d.shape != (frame.intrinsics.height, frame.intrinsics.width):
         return (f"depth shape {d.shape} does not match intrinsics "
                 f"{frame.intrinsics.height}x{frame.intrinsics.width}")
-    if not math.isfinite(frame.t_s):
-        return "capture time is not finite"
+    if not (math.isfinite(frame.t_s) and frame.t_s > 0):
+        return f"capture time {frame.t_s!r} s is not a positive finite number"
     if last_t_s is not None and frame.t_s <= last_t_s:
         return f"capture time {frame.t_s:.6f} s does not advance (last {last_t_s:.6f} s)"
     if now_s is not None and frame.t_s > now_s + FUTURE_TOLERANCE_S:
@@ -105,6 +104,7 @@ class Pipeline:
         self._stale_announced = False
         self._last_range_t_s: float | None = None
         self._last_range_boot_ms = 0
+        self._last_valid_range_t_s: float | None = None
         self.frames_in = 0
         self.frames_refused = 0
 
@@ -209,24 +209,35 @@ class Pipeline:
         t = self._last_frame_t_s
         return t is not None and now_s - t <= self.cfg.obstacle.stale_after_s
 
+    def range_fresh(self, now_s: float) -> bool:
+        """A valid laser sample within RANGE_LOST_S (or no rangefinder configured)."""
+        if self.cfg.rangefinder.source == "none":
+            return True
+        t = self._last_valid_range_t_s
+        return t is not None and now_s - t <= RANGE_LOST_S
+
     def system_status(self, now_s: float) -> int:
-        """MAV_STATE for our heartbeat: STANDBY before the first frame, CRITICAL when stale."""
-        if self._last_frame_t_s is None:
-            return MAV_STATE_STANDBY
-        return MAV_STATE_ACTIVE if self.depth_fresh(now_s) else MAV_STATE_CRITICAL
+        """MAV_STATE for our heartbeat: STANDBY before the first frame; CRITICAL when depth is
+        stale or the laser is lost (a sensor is gone); ACTIVE otherwise."""
+        t = self._last_frame_t_s
+        return messages.system_status_for(None if t is None else now_s - t, self.range_fresh(now_s),
+                                          self.cfg.obstacle.stale_after_s)
 
     # --- the rangefinder path -------------------------------------------------------
     def on_range(self, sample: RangeSample, now_s: float, time_boot_ms: int) -> dict | None:
         """DISTANCE_SENSOR kwargs for a downward sample; None for samples we must not send.
 
         A forward laser is never sent as DISTANCE_SENSOR: it would fight the
-        OBSTACLE_DISTANCE boundary in ArduPilot's proximity library.
+        OBSTACLE_DISTANCE boundary in ArduPilot's proximity library. A laser read
+        from the autopilot (rangefinder.source = mavlink) is not sent back.
         """
-        if sample.orientation != 25:
-            return None
         if self._last_range_t_s is not None and sample.t_s <= self._last_range_t_s:
             return None  # a repeated sample is not news
         self._last_range_t_s = sample.t_s
+        if sample.valid:
+            self._last_valid_range_t_s = sample.t_s
+        if sample.orientation != 25 or self.cfg.rangefinder.source == "mavlink":
+            return None  # forward: see above; mavlink: the autopilot has it already
         # ArduPilot applies a DISTANCE_SENSOR only when time_boot_ms changes: two samples in the
         # same millisecond (a source catching up) must still carry distinct, rising stamps.
         boot_ms = max(1, int(time_boot_ms), self._last_range_boot_ms + 1)

@@ -19,7 +19,7 @@ def frame(t_s, seq=1, depth=None):
 
 @pytest.fixture
 def core():
-    return Pipeline(load_config(None, {"enhancer.name": "none"}))
+    return Pipeline(load_config(None, {"enhancer.name": "none", "rangefinder.source": "none"}))
 
 
 def test_a_jittery_30fps_camera_under_a_30hz_cap_sends_every_frame(core):
@@ -96,3 +96,21 @@ def test_layout_follows_the_autopilot_unless_configured():
     assert unsafe.layout_kind == "fov"
     unsafe.set_autopilot("px4")          # PX4 would read past narrow elements: refused
     assert unsafe.layout_kind == "px4" and unsafe.layout_overridden
+
+
+def test_a_lost_laser_makes_the_heartbeat_critical_and_a_pixhawk_laser_is_not_echoed():
+    core = Pipeline(load_config(None, {"rangefinder.source": "sim"}))
+    core.on_frame(frame(1.0), None, None, 1.01)
+    assert core.system_status(1.02) == MAV_STATE_CRITICAL            # no laser sample yet
+    core.on_range(RangeSample(t_s=1.0, range_cm=100, min_cm=5, max_cm=4000), 1.02, 1020)
+    assert core.system_status(1.05) == MAV_STATE_ACTIVE
+    core.on_range(RangeSample(t_s=1.05, range_cm=1, min_cm=5, max_cm=4000), 1.06, 1060)  # no return
+    core.on_frame(frame(1.5, 2), None, None, 1.51)
+    assert core.system_status(1.52) == MAV_STATE_CRITICAL            # last valid sample 0.52 s ago
+    pixhawk = Pipeline(load_config(None, {"rangefinder.source": "mavlink"}))
+    assert pixhawk.on_range(RangeSample(t_s=1.0, range_cm=100, min_cm=5, max_cm=4000), 1.0, 1000) is None
+    assert pixhawk.range_fresh(1.1)
+
+
+def test_a_zero_capture_time_is_refused_not_raised(core):
+    assert "positive" in core.on_frame(frame(0.0), None, None, 0.01).refused
