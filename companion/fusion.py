@@ -61,6 +61,10 @@ STATES = ("fused", "holding", "disagree", "unfused")
 
 GATE = 0.08                 # relative jump from a confident filtered scale refused as a disagreement
 CONFIDENT = 0.5             # the gate only applies once the filter is this confident
+SIGMA_SCALE = 0.02          # nominal 1-sigma of one frame's scale estimate (quality 1)
+SIGMA_OFFSET_M = 0.03       # ... and of its offset
+SPREAD_TIME_S = 1.0         # time constant of the frame-to-frame scatter estimate
+CONF_SIGMA = 0.04           # confidence = 1 - sigma(scale) / CONF_SIGMA (clipped)
 MAX_OFFSET_M = 0.3          # |offset| bound; a larger constant error is not a "small offset"
 FIT_SAMPLES = 4000          # pixels used by the robust fit (strided subsample; plenty for 3 parameters)
 MIN_GROUND_PX = 40          # fewer ground inliers than this: no estimate on this frame
@@ -71,6 +75,7 @@ NEAR_FIELD_FACTOR = 3.0
 MAX_GROUND_TILT_DEG = 12.0  # a fitted ground tilted more than this from level is not believed
 MIN_TILT_UPDATE_DEG = 0.75  # smaller turns of the ground normal are not applied: a 5 cm depth offset
                             # mimics a 0.4-0.55 degree tilt (measured), slopes of 1 degree are exact
+MIN_TILT_INLIERS_FRAC = 0.2 # ... and only with at least this fraction of FIT_SAMPLES as ground inliers
 REFINE_TILT_DEG = 0.1       # once on a slope, the normal is refined while it still turns by this
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
@@ -130,10 +135,26 @@ def predicted_ground_depth(n_cam: np.ndarray, d_m: float, xn: np.ndarray, yn: np
     return z
 
 
+def _confidence(var_scale: float) -> float:
+    return float(min(1.0, max(0.0, 1.0 - math.sqrt(max(var_scale, 0.0)) / CONF_SIGMA)))
+
+
 def laser_hit_camera(range_m: float, laser_pos_b: np.ndarray, mount: Mount) -> np.ndarray:
     """Where a downward beam of ``range_m`` ends, in the camera frame (metres)."""
     hit_b = laser_pos_b + range_m * np.array([0.0, 0.0, 1.0])
     return body_from_camera(mount).T @ (hit_b - np.array([mount.x_m, mount.y_m, mount.z_m]))
+
+
+def _tukey_cost(zm: np.ndarray, zp: np.ndarray, raw: "_Raw", c: float) -> float:
+    """Tukey biweight cost of the ground model over every measured pixel (those the plane misses
+    count as full outliers), residuals normalised by the Z^2 stereo noise model."""
+    ok = np.isfinite(zm) & (zm > 0)
+    zpk = zp[ok]
+    hit = np.isfinite(zpk)
+    sig = np.maximum(zpk[hit], 1.0) ** 2
+    u = (zm[ok][hit] - (raw.scale * zpk[hit] + raw.offset_m)) / sig / c
+    rho = np.where(np.abs(u) < 1.0, 1.0 - (1.0 - u * u) ** 3, 1.0)
+    return float(rho.sum() + np.count_nonzero(~hit))
 
 
 def _plane_normal(zm: np.ndarray, xs: np.ndarray, ys: np.ndarray, wts: np.ndarray,
@@ -193,6 +214,10 @@ class _Estimate:
     offset_m: float
     confidence: float
     t_s: float                          # when it was last confirmed by a good raw estimate
+    var_scale: float = 0.0              # Kalman variance of scale
+    var_offset: float = 0.0             # ... and of the offset (m^2)
+    spread2: float = 0.0                # running mean of squared scale innovations (frame-to-frame noise)
+    spread2_offset: float = 0.0         # ... of the offset's (m^2)
 
 
 @dataclass
@@ -201,6 +226,7 @@ class _Raw:
     offset_m: float
     quality: float                      # (0, 1]
     inliers: int
+    resid: float = 0.0                  # robust residual scale of the fit (per m^2 of depth)
 
 
 class ScaleFusion:
@@ -329,21 +355,29 @@ class ScaleFusion:
         plane = level
         # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
         # (measured: offsets at their bound) before the normal has been corrected.
-        first = self._fit_scale(zm, predicted_ground_depth(*plane, xs, ys).astype(np.float64), allow_offset=False)
+        zp_best = predicted_ground_depth(*plane, xs, ys).astype(np.float64)
+        first = self._fit_scale(zm, zp_best, allow_offset=False)
         if first is None:
             return None, level
         # Turn the plane until the camera's own ground agrees with it (still without an offset, which
         # would otherwise soak up the rest of a slope), then fit scale and offset against it.
         best = first
-        for _ in range(4):
+        # A partial view of the ground (few inliers) cannot tell a slope from noise: stay level.
+        for _ in range(4 if first[0].inliers >= MIN_TILT_INLIERS_FRAC * FIT_SAMPLES else 0):
             turned = self._tilted_plane(zm, xs, ys, best[1], 0.0, plane, level, hit_c)
             if turned is None:
                 break
-            fit = self._fit_scale(zm, predicted_ground_depth(*turned, xs, ys).astype(np.float64),
-                                  allow_offset=False)
+            zp_turned = predicted_ground_depth(*turned, xs, ys).astype(np.float64)
+            fit = self._fit_scale(zm, zp_turned, allow_offset=False)
             if fit is None:
                 break
-            plane, best = turned, fit
+            # Take the turn only if it lowers the robust cost at the level fit's noise scale: a real
+            # slope does (more ground explained); noisy low-light depth lets the normal run away onto a
+            # shrinking subset of pixels, which raises it.
+            c = 4.685 * first[0].resid
+            if _tukey_cost(zm, zp_turned, fit[0], c) >= _tukey_cost(zm, zp_best, best[0], c):
+                break
+            plane, best, zp_best = turned, fit, zp_turned
         final = self._fit_scale(zm, predicted_ground_depth(*plane, xs, ys).astype(np.float64))
         if final is not None:
             best = final
@@ -424,11 +458,11 @@ class ScaleFusion:
                 break
         inl = int(np.count_nonzero(wts))
         # Quality: enough inliers, and a tight fit (s_n is the residual scale per metre^2 of depth).
-        n_q = min(1.0, inl / 400.0)
+        n_q = min(1.0, inl / (0.25 * FIT_SAMPLES))
         spread_q = min(1.0, max(0.2, 0.02 / s_n))
         full = np.zeros_like(zm_all)
         full[idx] = wts
-        return _Raw(scale, offset, max(0.05, n_q * spread_q), inl), full
+        return _Raw(scale, offset, max(0.05, n_q * spread_q), inl, s_n), full
 
     def _fit_forward(self, depth: np.ndarray, mount: Mount, intr: Intrinsics, range_m: float) -> _Raw | None:
         hit_b = self.laser_pos_b + range_m * np.array([1.0, 0.0, 0.0])
@@ -466,19 +500,37 @@ class ScaleFusion:
         if abs(raw.scale - 1.0) > self.cfg.max_scale_error:
             return "disagree", (f"laser and camera disagree: scale {raw.scale:.3f} beyond "
                                 f"{self.cfg.max_scale_error:.2f}")
-        if est is not None and est.confidence >= CONFIDENT and abs(raw.scale / est.scale - 1.0) > GATE:
-            return "disagree", f"scale jumped from {est.scale:.3f} to {raw.scale:.3f}"
+        r_s = (SIGMA_SCALE / raw.quality) ** 2
+        r_o = (SIGMA_OFFSET_M / raw.quality) ** 2
+        if est is not None:
+            r_s = max(r_s, est.spread2)          # low light: frames scatter more than their fit says
+            r_o = max(r_o, est.spread2_offset)
+            innov = raw.scale - est.scale
+            innov_o = raw.offset_m - est.offset_m
+            gate = max(GATE * est.scale, 4.0 * math.sqrt(est.var_scale + r_s))
+            if est.confidence >= CONFIDENT and abs(innov) > gate:
+                return "disagree", f"scale jumped from {est.scale:.3f} to {raw.scale:.3f}"
         if est is None:
-            # Taken directly (fast acquisition) but with low confidence, so that the jump gate only
-            # protects an estimate that several frames have confirmed.
-            self._est = _Estimate(raw.scale, raw.offset_m, raw.quality * 0.25, now_s)
-        else:
-            alpha = (1.0 - math.exp(-dt / self.cfg.smoothing_s)) * raw.quality if dt > 0 else 0.0
-            est.scale += alpha * (raw.scale - est.scale)
-            est.offset_m += alpha * (raw.offset_m - est.offset_m)
-            beta = 1.0 - math.exp(-dt / self.cfg.smoothing_s) if dt > 0 else 0.0
-            est.confidence += beta * (raw.quality - est.confidence)
-            est.t_s = now_s
+            # The first estimate is taken as it is (fast acquisition) but trusted like a quarter of a
+            # frame, so the next frames outvote it and the jump gate waits for a confirmed value; then
+            # a scalar Kalman filter per parameter averages frames in.
+            self._est = _Estimate(raw.scale, raw.offset_m, 0.0, now_s, 4.0 * r_s, 4.0 * r_o, r_s, r_o)
+            self._est.confidence = _confidence(r_s)
+            return "fused", "laser fresh"
+        # Random-walk process noise sized so that at the nominal noise the steady gain is dt / tau,
+        # i.e. the filter behaves like a first-order lag with time constant fusion.smoothing_s.
+        k_dt = dt / self.cfg.smoothing_s
+        p_s = est.var_scale + SIGMA_SCALE ** 2 * k_dt ** 2
+        p_o = est.var_offset + SIGMA_OFFSET_M ** 2 * k_dt ** 2
+        g_s, g_o = p_s / (p_s + r_s), p_o / (p_o + r_o)
+        est.scale += g_s * innov
+        est.offset_m += g_o * innov_o
+        est.var_scale, est.var_offset = (1.0 - g_s) * p_s, (1.0 - g_o) * p_o
+        beta = 1.0 - math.exp(-dt / SPREAD_TIME_S) if dt > 0 else 0.0
+        est.spread2 += beta * (innov * innov - est.spread2)
+        est.spread2_offset += beta * (innov_o * innov_o - est.spread2_offset)
+        est.confidence = _confidence(est.var_scale)
+        est.t_s = now_s
         return "fused", "laser fresh"
 
     def _applied(self, now_s: float) -> _Estimate | None:
