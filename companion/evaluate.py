@@ -209,7 +209,10 @@ def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: 
         for s in load_sim_samples(root):
             yield s.name, [s]
         return
-    names = {"test": MIDDLEBURY_TEST, "train": MIDDLEBURY_TRAIN, "all": None}[split]
+    if split.startswith("scenes:"):
+        names = tuple(n for n in split[7:].split(",") if n)
+    else:
+        names = {"test": MIDDLEBURY_TEST, "train": MIDDLEBURY_TRAIN, "all": None}[split]
     folders = scene_folders(root, names)
     if not folders:
         raise DataError(f"--data '{root}': no Middlebury 2014 scenes (split '{split}') and no simulator pairs")
@@ -357,7 +360,16 @@ def write_plots(folder: Path, names: list[str], results: list[dict], examples) -
     fig.tight_layout()
     fig.savefig(folder / "error_by_distance.png", dpi=90)
     plt.close(fig)
+    write_screen_plot(folder, results)
+
+
+def write_screen_plot(folder: Path, results: list[dict]) -> None:
+    """The screen protocol's error per distance, one line per enhancer."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
     if any(r["screen"] for r in results):
+        Path(folder).mkdir(parents=True, exist_ok=True)
         fig, ax = plt.subplots(figsize=(6, 4))
         for r in results:
             xs = [s["distance_m"] for s in r["screen"]]
@@ -367,7 +379,7 @@ def write_plots(folder: Path, names: list[str], results: list[dict], examples) -
         ax.set_ylabel("error of the 5x5 window mean (%)")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(folder / "screen_protocol.png", dpi=90)
+        fig.savefig(Path(folder) / "screen_protocol.png", dpi=90)
         plt.close(fig)
 
 
@@ -415,12 +427,14 @@ def screen_table(results: list[dict]) -> list[str]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default=None, help="enhancer name (see docs/models.md); 'default' = the daemon's")
+    p.add_argument("--model", default=None, help="enhancer name, or several separated by commas (see docs/models.md); "
+                                                      "'default' = the daemon's")
     p.add_argument("--all", action="store_true", help="every enhancer, on the same frames")
     p.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="Middlebury 2014 folder, simulator .npz folder, or sim:yard,room (repeatable)")
-    p.add_argument("--split", default="all", choices=("all", "train", "test"),
-                   help="Middlebury scenes to use (the fixed train/test split of shared/data)")
+    p.add_argument("--split", default="all",
+                   help="Middlebury scenes to use: all, train, test (the fixed split of shared/data) or "
+                        "scenes:NAME,NAME")
     p.add_argument("--light", type=float, default=3.0, metavar="LUX", help="simulated illumination")
     p.add_argument("--frames", type=int, default=3, help="exposures per Middlebury scene (a static sequence)")
     p.add_argument("--sim-views", type=int, default=4, help="views per simulated scene")
@@ -428,6 +442,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--weights-dir", default="", help="folder with manifest.json and weights (default models/)")
     p.add_argument("--json", default=None, metavar="OUT")
     p.add_argument("--plots", default=None, metavar="DIR")
     p.add_argument("--markdown", default=None, metavar="PATH",
@@ -442,30 +457,86 @@ def run(args: argparse.Namespace) -> int:
     if args.all:
         names = [n for n in enhancer_names() if n != "default"]
     elif args.model:
-        names = [args.model]
+        names = [n for n in args.model.split(",") if n]
     else:
         raise ConfigError("give --model NAME or --all")
+    if args.split not in ("all", "train", "test") and not args.split.startswith("scenes:"):
+        raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
     if args.light < 0 or not math.isfinite(args.light):
         raise ConfigError(f"--light {args.light}: must be a finite number of lux >= 0")
-    cfg = EnhancerConfig(device=args.device)
+    cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir)
     t0 = time.time()
-    results = evaluate(names, args.data, args.light, split=args.split, frames=args.frames, seed=args.seed,
-                       screen_frames=args.screen_frames, sim_views=args.sim_views, cfg=cfg,
-                       plots=Path(args.plots) if args.plots else None)
-    for r in results:
-        if r["model"] == "default":
-            r["resolves_to"] = default_name(cfg)
-    for r in results:
-        bands = ", ".join(f"{k}: AbsRel {_fmt(v['absrel'])} cov {_fmt(v['coverage'], pct=True)}%"
-                          for k, v in r["bands"].items() if v["pixels"])
-        s = r["sectors"]
-        print(f"{r['model']:>13}  {bands}  | sectors err {_fmt(s['mean_error_cm'], 1)} cm, dangerous "
-              f"{_fmt(s['dangerous_rate'], pct=True)}%, false {_fmt(s['false_obstacle_rate'], pct=True)}%")
+    plots = Path(args.plots) if args.plots else None
+    # Each --data value is its own section; the screen protocol runs once and is attached to each.
+    sections = []
+    for k, spec in enumerate(args.data):
+        sub = plots / f"data{k}" if plots is not None and len(args.data) > 1 else plots
+        sections.append((spec, evaluate(names, [spec], args.light, split=args.split, frames=args.frames,
+                                        seed=args.seed, screen_frames=0, sim_views=args.sim_views, cfg=cfg,
+                                        plots=sub)))
+    screen = None
+    if args.screen_frames > 0:
+        screen = evaluate(names, [], args.light, frames=args.frames, seed=args.seed,
+                          screen_frames=args.screen_frames, cfg=cfg, plots=None)
+        if plots is not None:
+            write_screen_plot(plots, screen)
+    for _spec, results in sections:
+        for r, sr in zip(results, screen or [None] * len(results)):
+            r["screen"] = sr["screen"] if sr else []
+            r["screen_frames"] = args.screen_frames
+            if r["model"] == "default":
+                r["resolves_to"] = default_name(cfg)
+    for spec, results in sections:
+        print(f"== {spec} ({args.light:g} lux)")
+        for r in results:
+            bands = ", ".join(f"{k}: AbsRel {_fmt(v['absrel'])} cov {_fmt(v['coverage'], pct=True)}%"
+                              for k, v in r["bands"].items() if v["pixels"])
+            s = r["sectors"]
+            print(f"{r['model']:>13}  {bands}  | sectors err {_fmt(s['mean_error_cm'], 1)} cm, dangerous "
+                  f"{_fmt(s['dangerous_rate'], pct=True)}%, false {_fmt(s['false_obstacle_rate'], pct=True)}%")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results[0] if len(results) == 1 else results, indent=1) + "\n")
+        if len(sections) == 1 and len(names) == 1:
+            blob = sections[0][1][0]
+        elif len(sections) == 1:
+            blob = sections[0][1]
+        else:
+            blob = {spec: results for spec, results in sections}
+        Path(args.json).write_text(json.dumps(blob, indent=1) + "\n")
     if args.markdown:
-        title = f"{', '.join(args.data)} (split {args.split}), {args.light:g} lux"
-        Path(args.markdown).write_text("\n".join(markdown_table(title, results) + screen_table(results)))
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(results_markdown(args, sections))
     print(f"evaluated {len(names)} enhancer(s) in {time.time() - t0:.0f} s")
     return 0
+
+
+def results_markdown(args, sections) -> str:
+    """docs/results.md: how it was made, one table per data set, the screen protocol."""
+    from .config import EnhancerConfig
+    from .enhance import default_name
+    import shlex
+    import sys
+    cmd = "companion eval " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+    out = ["# Results: depth enhancers under simulated low light", "",
+           f"Generated by `{cmd}` (commit-independent: rerun it to refresh). Do not edit by hand." if cmd else "",
+           "",
+           f"- illumination: {args.light:g} lux (the simulator's sensor model, sitl/lowlight.py; one shared "
+           f"auto exposure per pair), seed {args.seed}",
+           f"- `default` is `{default_name(EnhancerConfig(weights_dir=args.weights_dir))}` (chosen on training/validation data only, models/manifest.json)",
+           f"- Middlebury: {args.frames} exposures per scene, fed as a static sequence; native resolution "
+           "and each scene's own calibration; split "
+           f"`{args.split}` (the test scenes are Motorcycle, MotorcycleE, Piano, PianoL, Vintage — never "
+           "trained or tuned on)",
+           "- simulated: ZED-like 640x360 views of the built-in scenes, poses drawn from seeds disjoint from "
+           "training's; `yard` was never trained on, `room`/`corridor` were (at other poses)",
+           "- AbsRel / coverage per TRUE-depth band; coverage = share of ground-truth pixels with a finite "
+           "output; sector columns: the 72 OBSTACLE_DISTANCE values vs those from true depth "
+           "(dangerous = free or farther than truth by > max(10 %, 30 cm) where truth has an obstacle; "
+           "unknown = no data where truth has an obstacle); screen err = mean over distances of the study's "
+           f"screen protocol ({args.screen_frames} frames per distance)", ""]
+    for spec, results in sections:
+        out += markdown_table(f"{spec} (split {args.split})" if not spec.startswith("sim:") else spec, results)
+    if sections and sections[0][1] and sections[0][1][0]["screen"]:
+        out += ["### The study's screen protocol (% error of the 5x5 window mean, per distance)", ""]
+        out += screen_table(sections[0][1])
+    return "\n".join(out) + "\n"

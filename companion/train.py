@@ -128,14 +128,14 @@ def loss_fn(arch: str, model, depth, left, right, gt):
     if arch in ("paper-depth", "paper-stereo"):
         target = paper_normalise(torch.where(valid_gt, gt, torch.full_like(gt, float("nan"))))
         return (((out - target) ** 2) * valid_gt).sum() / n
-    q, logit = out
+    q, logit, _keep, _ctx = out
     q_gt = torch.where(valid_gt, INV_REF_M / gt.clamp_min(1e-3), torch.ones_like(gt))
     log_err = (torch.log(q.clamp_min(1e-4)) - torch.log(q_gt)).abs()
     depth_loss = (log_err * valid_gt).sum() / n
-    # Confidence: "is this pixel within 10 % of the truth" (a calibrated probability via BCE).
-    target = (log_err.detach() < math.log(1.10)).float()
+    # Confidence: "is this pixel within 5 % of the truth" (a calibrated probability via BCE).
+    target = (log_err.detach() < math.log(1.05)).float()
     conf_loss = (F.binary_cross_entropy_with_logits(logit, target, reduction="none") * valid_gt).sum() / n
-    return depth_loss + 0.2 * conf_loss
+    return depth_loss + 0.5 * conf_loss
 
 
 def validate(arch: str, model, data: TrainData, device, conf_min: float = 0.5) -> dict:
@@ -164,6 +164,54 @@ def validate(arch: str, model, data: TrainData, device, conf_min: float = 0.5) -
     return {"absrel": err_sum / max(n_both, 1), "coverage": n_both / max(n_gt, 1),
             "raw_absrel": raw_err / max(n_raw, 1), "raw_coverage": n_raw / max(n_gt, 1),
             "images": len(data.depth)}
+
+
+THRESHOLDS = tuple(round(0.5 + 0.05 * i, 2) for i in range(10))
+
+
+def calibrate_bands(arch: str, model, data: TrainData, device, log=print) -> dict:
+    """Per-distance-band output rules for ``ours``, chosen on the VALIDATION images only.
+
+    For each band, the candidates are the confidence thresholds in THRESHOLDS (keeping output pixels
+    whose depth lies in the band) and "raw" (the measurements in the band, unchanged). A threshold
+    qualifies when, on the band's true-depth pixels, its AbsRel is no higher and its coverage no lower
+    than the raw measurements'; the qualifying one with the most coverage wins, else "raw".
+    Returns {"band_rules": {band: threshold | "raw"}, "table": {band: {candidate: metrics}}}.
+    """
+    import torch
+    from .enhance.models import BAND_EDGES_M, to_depth, to_inputs
+    from .evaluate import BANDS, BandSums
+    cands = ("raw", *THRESHOLDS)
+    sums = {b: {c: BandSums() for c in cands} for b in BANDS}
+    model.eval()
+    with torch.inference_mode():
+        for d, l, r, g in zip(data.depth, data.left, data.right, data.gt):
+            t_in = [torch.from_numpy(a)[None, None].to(device) for a in (d, l, r)]
+            inputs = to_inputs(arch, *t_in)
+            depth, conf = to_depth(arch, model(*inputs), inputs)
+            pred, c = depth[0, 0].cpu().numpy(), conf[0, 0].cpu().numpy()
+            gt_ok = np.isfinite(g)
+            for b, (lo, hi) in BAND_EDGES_M.items():
+                truth = gt_ok & (g >= BANDS[b][0]) & (g < BANDS[b][1] if b != "10-20" else g <= BANDS[b][1])
+                in_raw = np.isfinite(d) & (d >= lo) & (d < hi)
+                sums[b]["raw"].add(np.where(in_raw, d, np.nan)[truth], g[truth])
+                in_pred = np.isfinite(pred) & (pred >= lo) & (pred < hi)
+                for t in THRESHOLDS:
+                    sums[b][t].add(np.where(in_pred & (c >= t), pred, np.nan)[truth], g[truth])
+    model.train()
+    table = {b: {str(k): v.result() for k, v in sums[b].items()} for b in BANDS}
+    rules = {}
+    for b in BANDS:
+        raw = table[b]["raw"]
+        best, best_cov = "raw", raw["coverage"] or 0.0
+        if raw["pixels"] and raw["absrel"] is not None:
+            for t in THRESHOLDS:
+                m = table[b][str(t)]
+                if m["absrel"] is not None and m["absrel"] <= raw["absrel"] and m["coverage"] > best_cov:
+                    best, best_cov = t, m["coverage"]
+        rules[b] = best
+    log("band rules (validation): " + ", ".join(f"{b}: {v}" for b, v in rules.items()))
+    return {"band_rules": rules, "table": table}
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -255,6 +303,7 @@ def train(args: argparse.Namespace, log=print) -> dict:
         ckpt_path.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"arch": args.model, "model": model.state_dict(), "optim": opt.state_dict(),
                     "epoch": epoch + 1, "history": json.dumps(history)}, ckpt_path)
+    calib = calibrate_bands(args.model, model, val_data, device, log) if args.model == "ours" else None
     model = model.cpu().eval()
     summary = {"model": args.model, "epochs": args.epochs, "seed": args.seed, "steps_per_epoch": args.steps,
                "batch": args.batch, "crop": args.crop, "lr": args.lr, "lux": list(lux), "data": args.data,
@@ -262,7 +311,8 @@ def train(args: argparse.Namespace, log=print) -> dict:
                "train_images": len(train_data.depth), "val_images": len(val_data.depth),
                "train_names": sorted(set(train_data.names))[:40], "val_names": sorted(set(val_data.names))[:40],
                "history": history, "train_time_s": round(time.time() - t0, 1),
-               "parameters": int(sum(p.numel() for p in model.parameters()))}
+               "parameters": int(sum(p.numel() for p in model.parameters())),
+               "calibration": calib}
     # Only deterministic facts go into the weights file, so the same seed gives the same sha256.
     stored = {k: v for k, v in summary.items() if k not in ("train_time_s",)}
     sha = save_weights(model, args.model, out, {"summary": json.dumps(stored, sort_keys=True)})
@@ -276,6 +326,8 @@ def train(args: argparse.Namespace, log=print) -> dict:
         manifest["models"][args.model] = {"file": out.name, "sha256": sha, "arch": args.model,
                                           "epochs": args.epochs, "seed": args.seed,
                                           "val": history[-1] if history else None}
+        if calib is not None:
+            manifest["models"][args.model]["band_rules"] = calib["band_rules"]
         write_manifest(out.parent, manifest)
         (out.parent / f"{args.model}.md").write_text(model_card(summary, args))
     log(f"wrote {out} (sha256 {sha})")
@@ -303,6 +355,21 @@ def model_card(summary: dict, args) -> str:
     for h in summary["history"]:
         lines.append(f"| {h['epoch']} | {h['train_loss']:.4f} | {h['absrel']:.4f} | {h['coverage']:.3f} | "
                      f"{h['raw_absrel']:.4f} | {h['raw_coverage']:.3f} |")
+    calib = summary.get("calibration")
+    if calib:
+        from .evaluate import BANDS
+        lines += ["", "## Output rules per distance band, calibrated on the validation images", "",
+                  "Per band (by output depth): a confidence threshold, or `raw` = the measurements unchanged. "
+                  "A threshold is used only where, on validation, it had AbsRel <= raw and coverage >= raw "
+                  "(the one with most coverage); otherwise `raw`. Chosen: "
+                  + ", ".join(f"{b}: **{v}**" for b, v in calib["band_rules"].items()), "",
+                  "| candidate | " + " | ".join(f"AbsRel / cov. {b}" for b in BANDS) + " |",
+                  "| --- " * (len(BANDS) + 1) + "|"]
+
+        def cell(m):
+            return "–" if m["absrel"] is None else f"{m['absrel']:.4f} / {100 * m['coverage']:.1f} %"
+        for cand in calib["table"][next(iter(BANDS))]:
+            lines.append(f"| {cand} | " + " | ".join(cell(calib["table"][b][cand]) for b in BANDS) + " |")
     lines += ["", f"Final: AbsRel {last.get('absrel', float('nan')):.4f}, coverage "
                   f"{last.get('coverage', float('nan')):.3f} on validation. Test-scene results: docs/results.md.",
               ""]

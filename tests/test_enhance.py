@@ -183,8 +183,9 @@ def test_ours_shapes_dtype_and_positive_output(hw):
     q = torch.rand(1, 1, *hw) * 0.5 + 0.05
     mask = (torch.rand(1, 1, *hw) > 0.6).float()
     with torch.inference_mode():
-        q_out, logit = m(q * mask, mask, torch.rand(1, 1, *hw))
-    assert q_out.shape == (1, 1, *hw) and logit.shape == (1, 1, *hw)
+        q_out, logit, keep, q_ctx = m(q * mask, mask, torch.rand(1, 1, *hw))
+    assert q_out.shape == (1, 1, *hw) and logit.shape == (1, 1, *hw) and keep.shape == (1, 1, *hw)
+    assert float(keep[mask == 0].abs().max()) == 0.0
     assert q_out.dtype == torch.float32 and bool(torch.isfinite(q_out).all()) and float(q_out.min()) > 0
 
 
@@ -195,7 +196,7 @@ def test_ours_receptive_field_reaches_a_large_hole():
     mask = torch.ones_like(q)
     mask[..., 28:68, 44:84] = 0              # a 40 x 40 hole
     q.requires_grad_(True)
-    out, _ = m(q * mask, mask, torch.full_like(q, 0.5))
+    out, _, _, _ = m(q * mask, mask, torch.full_like(q, 0.5))
     out[0, 0, 48, 64].backward()
     g = q.grad[0, 0].abs()
     assert float(g[:, :40].sum()) > 0         # the hole's centre depends on pixels > 24 px away
@@ -248,3 +249,15 @@ def test_confidence_threshold_is_configurable():
     n_lo = np.isfinite(lo.enhance(frame_of(depth)).depth_m).sum()
     n_hi = np.isfinite(hi.enhance(frame_of(depth)).depth_m).sum()
     assert n_lo > n_hi >= 40 * 48
+
+
+def test_band_rules_keep_raw_where_the_model_could_not_beat_it():
+    from companion.enhance.models import apply_band_rules
+    raw = np.array([[1.0, np.nan, 12.0, np.nan]], np.float32)
+    pred = np.array([[1.1, 1.5, 13.0, 15.0]], np.float32)
+    conf = np.array([[0.9, 0.6, 0.99, 0.99]], np.float32)
+    out, c = apply_band_rules(pred, conf, raw, {"0-2": 0.7, "2-5.5": 0.5, "5.5-10": 0.5, "10-20": "raw"}, 0.5)
+    # 0-2 m: 1.1 kept (0.9 >= 0.7), 1.5 dropped (0.6 < 0.7); beyond 10 m: the measurement, never a fill
+    assert out[0, 0] == pytest.approx(1.1) and np.isnan(out[0, 1])
+    assert out[0, 2] == pytest.approx(12.0) and np.isnan(out[0, 3])
+    assert c[0, 2] == 1.0 and c[0, 1] == 0.0

@@ -72,8 +72,11 @@ class LearnedEnhancer:
                                  f"(train them: companion train --model {arch} ...)")
             model = ARCHITECTURES[arch]()
             self.meta = load_weights(model, arch, folder / entry["file"], entry.get("sha256"))
+            # A model calibrated on validation data brings its own per-band output rules.
+            self.band_rules = entry.get("band_rules")
         else:
             self.meta = {}
+            self.band_rules = None
         self.model = model.to(self.device).eval()
         # The fastest backend whose depth matches this fp32 model within 1 cm (measured; logged).
         from .fast import accelerate
@@ -103,7 +106,11 @@ class LearnedEnhancer:
         with torch.inference_mode():
             inputs = to_inputs(self.name, depth_t, left, right)
             depth, conf = to_depth(self.name, self.backend(*inputs), inputs)
-        return finish(frame, depth[0, 0].float().cpu().numpy(), conf[0, 0].float().cpu().numpy(), self.cfg)
+        depth_np, conf_np = depth[0, 0].float().cpu().numpy(), conf[0, 0].float().cpu().numpy()
+        if self.band_rules:
+            from .models import apply_band_rules
+            depth_np, conf_np = apply_band_rules(depth_np, conf_np, d, self.band_rules, self.cfg.confidence_min)
+        return finish(frame, depth_np, conf_np, self.cfg)
 
 
 def make_enhancer(name: str, cfg: EnhancerConfig | None = None):

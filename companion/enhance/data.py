@@ -201,9 +201,9 @@ def _first_key(z, names: tuple[str, ...], path: Path):
 def load_sim_samples(root: str | Path, limit: int | None = None) -> list[Sample]:
     """Read a simulator dataset: each .npz holds at least a matched depth and its true depth.
 
-    Accepted keys (first found wins): input depth ``depth_m``/``input_depth_m``/``stereo_depth_m``;
-    truth ``gt_depth_m``/``true_depth_m``/``target_depth_m``; images ``left``/``left_grey``/``left_u8``,
-    ``right``/``right_grey``/``right_u8``; intrinsics ``intrinsics`` = [fx, fy, cx, cy, W, H, B] or
+    Keys as ``sitl.dataset`` writes them (first found wins): input depth ``raw_depth_m`` (or
+    ``depth_m``); truth ``truth_m`` (or ``gt_depth_m``; its +-inf become NaN = no truth); images
+    ``left_u8``/``right_u8``; intrinsics ``intrinsics`` = [fx, fy, cx, cy, W, H, B] or
     ``fx``, ``fy``, ``cx``, ``cy``, ``baseline_m``.
     """
     root = Path(root)
@@ -216,13 +216,13 @@ def load_sim_samples(root: str | Path, limit: int | None = None) -> list[Sample]
             z = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as exc:
             raise DataError(f"cannot read simulator pair '{path}': {exc}") from exc
-        depth = _first_key(z, ("depth_m", "input_depth_m", "stereo_depth_m", "lowlight_depth_m"), path)
-        gt = _first_key(z, ("gt_depth_m", "true_depth_m", "target_depth_m", "truth_depth_m"), path)
+        depth = _first_key(z, ("raw_depth_m", "depth_m", "input_depth_m", "stereo_depth_m"), path)
+        gt = _first_key(z, ("truth_m", "gt_depth_m", "true_depth_m", "target_depth_m"), path)
         if depth is None or gt is None:
             raise DataError(f"simulator pair '{path}' lacks an input depth or a true depth "
                             f"(keys: {', '.join(z.files)})")
-        left = _first_key(z, ("left", "left_grey", "left_u8"), path)
-        right = _first_key(z, ("right", "right_grey", "right_u8"), path)
+        left = _first_key(z, ("left_u8", "left", "left_grey"), path)
+        right = _first_key(z, ("right_u8", "right", "right_grey"), path)
         h, w = depth.shape
         if "intrinsics" in z.files:
             k = [float(v) for v in np.asarray(z["intrinsics"]).ravel()]

@@ -99,10 +99,12 @@ def pyramid_fill(q: torch.Tensor, m: torch.Tensor, levels: int = 5) -> torch.Ten
 
 
 class LiteFill(nn.Module):
-    """Ours. ``forward(q, mask, grey)`` -> (q_out, confidence_logit), all (N,1,H,W).
+    """Ours. ``forward(q, mask, grey)`` -> (q_out, confidence_logit, keep, q_context), all (N,1,H,W).
 
     ``q`` = INV_REF_M / depth (0 where invalid), ``mask`` 1 where the input depth is valid,
-    ``grey`` the left image in [0, 1]. H and W need not be multiples of anything.
+    ``grey`` the left image in [0, 1]. H and W need not be multiples of anything. ``keep`` in [0, 1]
+    is how much of each measurement survives (0 where there is none); ``q_out`` blends softly (for
+    training), inference (:func:`to_depth`) decides hard: a kept measurement exactly, else the context.
     """
 
     inputs = ("depth", "mask", "left")
@@ -133,14 +135,15 @@ class LiteFill(nn.Module):
         y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
         out = self.head(self.fuse(x + y))
         q_low = fill + 0.1 * scale * out[:, 0:1]
-        up = F.interpolate(torch.cat([q_low, out[:, 1:5]], 1), size=(h, w), mode="bilinear", align_corners=False)
+        slopes = F.softplus(out[:, 3:5] + self.gate_scale.view(1, 2, 1, 1))   # at low resolution: cheap
+        up = F.interpolate(torch.cat([q_low, out[:, 1:3], slopes], 1), size=(h, w), mode="bilinear",
+                           align_corners=False)
         q_ctx, conf_l, gate_b, gate_k, conf_k = up[:, 0:1], up[:, 1:2], up[:, 2:3], up[:, 3:4], up[:, 4:5]
         # Relative disagreement between the measurement and its context: large = likely a mismatch.
-        rel = (q - q_ctx).abs() / q_ctx.abs().clamp_min(1e-3) * mask
-        keep = torch.sigmoid(gate_b - F.softplus(gate_k + self.gate_scale[0]) * 20.0 * rel) * mask
-        q_out = keep * q + (1 - keep) * q_ctx
-        conf = conf_l + keep * F.softplus(conf_k + self.gate_scale[1])
-        return q_out, conf
+        rel = (q - q_ctx).abs() / q_ctx.clamp_min(1e-3) * mask
+        keep = torch.sigmoid(gate_b - 20.0 * gate_k * rel) * mask
+        q_out = q_ctx + keep * (q - q_ctx)
+        return q_out, conf_l + keep * conf_k, keep, q_ctx
 
 
 ARCHITECTURES: dict[str, type[nn.Module]] = {"paper-depth": PaperDepth, "paper-stereo": PaperStereo,
@@ -182,6 +185,47 @@ def to_depth(arch: str, out, inputs: tuple[torch.Tensor, ...]) -> tuple[torch.Te
         # pixels in the 9x9 receptive field, capped at 1), so a hole far from any measurement is unknown.
         return depth, (4.0 * support(valid)).clamp(0.0, 1.0)
     if arch == "ours":
-        q, logit = out
-        return INV_REF_M / q.clamp_min(INV_REF_M / 1000.0), torch.sigmoid(logit)
+        _q_soft, logit, keep, q_ctx = out
+        # A measurement the gate keeps stays exactly as measured (its confidence is at least the
+        # gate's); anything else, fills and replaced mismatches, must earn its place through the
+        # learned confidence.
+        kept = keep >= 0.5
+        q = torch.where(kept, inputs[0], q_ctx)
+        conf = torch.where(kept, torch.maximum(torch.sigmoid(logit), keep), torch.sigmoid(logit))
+        # No support for depths outside what this frame measured (with a margin): such a fill is
+        # unknown, not "far" — it would otherwise be read as free space.
+        q_in, mask = inputs[0], inputs[1] > 0
+        big = torch.full_like(q_in, float("inf"))
+        q_lo = torch.where(mask, q_in, big).amin((2, 3), keepdim=True)
+        q_hi = torch.where(mask, q_in, -big).amax((2, 3), keepdim=True)
+        conf = conf * ((q >= 0.7 * q_lo) & (q <= 1.4 * q_hi)).float()
+        return INV_REF_M / q.clamp_min(INV_REF_M / 1000.0), conf
     raise KeyError(arch)
+
+
+BAND_EDGES_M = {"0-2": (0.0, 2.0), "2-5.5": (2.0, 5.5), "5.5-10": (5.5, 10.0), "10-20": (10.0, float("inf"))}
+
+
+def apply_band_rules(depth_m, conf, raw_m, rules: dict, conf_min: float):
+    """Per-distance-band output rule for ``ours`` (numpy HxW arrays; rules calibrated on validation).
+
+    ``rules[band]`` is a confidence threshold (a pixel whose OUTPUT depth lies in the band is kept
+    when its confidence reaches max(threshold, conf_min)) or ``"raw"`` (in that band the output is the
+    measurement itself, where there is one: the model could not beat its input there on validation).
+    Returns (depth_m with NaN where dropped, confidence).
+    """
+    import numpy as np
+    out = np.full(depth_m.shape, np.nan, np.float32)
+    c_out = np.zeros(depth_m.shape, np.float32)
+    measured = np.isfinite(raw_m) & (raw_m > 0)
+    for band, (lo, hi) in BAND_EDGES_M.items():
+        rule = rules.get(band, conf_min)
+        if rule == "raw":
+            sel = measured & (raw_m >= lo) & (raw_m < hi)
+            out[sel] = raw_m[sel]
+            c_out[sel] = 1.0
+        else:
+            sel = np.isfinite(depth_m) & (depth_m >= lo) & (depth_m < hi) & (conf >= max(float(rule), conf_min))
+            out[sel] = depth_m[sel]
+            c_out[sel] = conf[sel]
+    return out, c_out
