@@ -1,0 +1,75 @@
+"""Fusion in the simulator: the simulated ZED (ray-cast views, low-light sensor, real SGBM) and the
+simulated LIDAR-Lite (datasheet noise) over the 'yard' scene, with the camera's depth scaled wrong.
+
+The camera error is applied on top of the simulated SGBM depth (``scale * Z + offset``); the truth is
+the simulator's exact depth. Judged within 10 m (the ground the laser can check), per frame, with the
+median ratio of fused to true depth. Images are 320x180 to keep the test fast.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import CameraConfig, FusionConfig, RangefinderConfig
+from companion.frame import Attitude, Mount
+from companion.fusion import ScaleFusion
+from sitl.camera import StereoCamera
+from sitl.lidar import LidarFaults, LidarLite, to_range_sample
+from sitl.scene import get_scene
+from sitl.vehicle import VehicleState
+
+
+def fly(scale, offset_m, lux, frames=12, fps=15.0, faults=LidarFaults(), seed=0):
+    scene = get_scene("yard")
+    cam = StereoCamera(scene, "320x180", mount=Mount(pitch_deg=-15.0, x_m=0.1))
+    laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults, seed=seed + 1)
+    rng = np.random.default_rng(seed)
+    fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    out = []
+    for i in range(frames):
+        t = i / fps
+        state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
+                             math.radians(3.0 * math.sin(t)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t)))
+        frame = cam.capture(state, t, lux, rng, seq=i)
+        depth = frame.depth_m.copy()
+        fin = np.isfinite(depth)
+        depth[fin] = scale * depth[fin] + offset_m
+        sample = to_range_sample(laser.measure(state, t))
+        res = fusion.update(frame.with_depth(depth), sample, Attitude(t, state.roll_rad, state.pitch_rad),
+                            t + 0.01)
+        out.append((res, depth, frame.truth_m))
+    return out
+
+
+def ratio(depth, truth):
+    ok = np.isfinite(depth) & np.isfinite(truth) & (truth < 10.0)
+    return float(np.median(depth[ok] / truth[ok]))
+
+
+@pytest.mark.parametrize("scale,offset_m", [(1.20, 0.05), (0.85, 0.0)])
+def test_good_light_within_2_percent_from_the_first_frames(scale, offset_m):
+    results = fly(scale, offset_m, lux=300.0)
+    for i, (res, cam, truth) in enumerate(results):
+        assert res.state == "fused"
+        assert abs(ratio(res.frame.depth_m, truth) - 1.0) < 0.02, i
+        assert abs(ratio(cam, truth) - 1.0) > 0.1
+
+
+def test_low_light_noisier_but_far_better_than_unfused():
+    # 3 lux: SGBM on shot-noise-limited images; one frame's own scale estimate scatters by about 8 %.
+    results = fly(1.20, 0.05, lux=3.0)
+    errors = [abs(ratio(res.frame.depth_m, truth) - 1.0) for res, _, truth in results]
+    assert max(errors) < 0.05 and float(np.mean(errors[4:])) < 0.03
+    assert all(abs(ratio(cam, truth) - 1.0) > 0.15 for _, cam, truth in results)
+
+
+def test_laser_faults_never_make_it_worse_than_unfused():
+    faults = LidarFaults(no_return_p=0.2, zero_run_p=0.05, nack_p=0.1, spike_p=0.1, outages=((0.3, 0.6),))
+    results = fly(1.15, 0.0, lux=300.0, frames=15, faults=faults, seed=3)
+    states = {res.state for res, _, _ in results}
+    assert "fused" in states and states <= {"fused", "holding", "disagree", "unfused"}
+    for res, cam, truth in results:
+        assert abs(ratio(res.frame.depth_m, truth) - 1.0) <= abs(ratio(cam, truth) - 1.0) + 0.005
