@@ -69,6 +69,11 @@ class CameraConfig:
                                   "coarser)", choices=(1, 2))
     min_depth_m: float = setting(0.3, "nearest depth the camera can measure", lo=0.05, hi=5.0)
     max_depth_m: float = setting(20.0, "farthest depth the camera reports", lo=1.0, hi=40.0)
+    sim_scene: str = setting("simple", "camera.source = sim: 'simple' (an analytic moving scene, camera "
+                                       "rate) or a full simulated world with low-light stereo matching",
+                             choices=("simple", "room", "corridor", "yard", "screen"))
+    sim_light_lux: float = setting(3.0, "camera.source = sim with a full world: illumination in lux",
+                                   lo=0.0, hi=100000.0)
     mount_yaw_deg: float = setting(0.0, "camera yaw on the body, positive to the right", lo=-180.0, hi=180.0)
     mount_pitch_deg: float = setting(0.0, "camera pitch on the body, positive up", lo=-90.0, hi=90.0)
     mount_roll_deg: float = setting(0.0, "camera roll on the body, positive right side down",

@@ -344,6 +344,7 @@ def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: st
         pipeline = make_pipeline(cfg)
         tap = recorder.tap if recorder is not None else None
         link = MavlinkLink(cfg.link, clock=clock, tap=tap)
+        world = world or sources.make_world(cfg)      # one world for the simulated camera and laser
         depth = sources.open_depth_source(cfg, clock, world=world)
         rng = sources.open_range_source(cfg, clock, link=link, world=world)
     except Exception as exc:

@@ -36,7 +36,12 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="flavour of the built-in fake autopilot (default ardupilot)")
     p.add_argument("--scenario", metavar="NAME", help="closed-loop scenario: approach-wall, corridor, screen, "
                    "dropout")
-    p.add_argument("--light", type=float, metavar="LUX", help="scene illumination for --scenario")
+    p.add_argument("--world", choices=("simple", "room", "corridor", "yard", "screen"),
+                   help="simulated scene for the real-time run (camera.sim_scene; default simple: an analytic "
+                        "moving scene at camera rate; the others render and stereo-match a low-light ZED, "
+                        "a few frames per second on a laptop CPU)")
+    p.add_argument("--light", type=float, metavar="LUX", help="scene illumination (camera.sim_light_lux) "
+                   "for --world or --scenario")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
     p.add_argument("--check", action="store_true",
                    help="exit 1 on a contract violation or (with --scenario) a collision")
@@ -57,6 +62,11 @@ def run(args) -> int:
         raise ConfigError(f"--duration {duration_s}: must be positive")
     fake = None
     base = {"camera.source": "sim", "rangefinder.source": "sim"}
+    if args.world:
+        base["camera.sim_scene"] = args.world
+        base["camera.fps"] = 15
+    if args.light is not None:
+        base["camera.sim_light_lux"] = args.light
     if not args.mavlink:
         from sitl.fake_autopilot import FakeAutopilot
         port = _free_udp_port()

@@ -13,6 +13,7 @@ time. These are for running the real threaded daemon against the simulated world
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -130,7 +131,13 @@ class SimDepthSource:
             return None
         frame = self.world.capture(t, self._seq)
         self._seq += 1
-        return frame
+        if frame is None:
+            return None
+        # Rendering and matching a frame takes this CPU 0.1-0.3 s, far longer than a ZED's
+        # exposure-to-delivery latency; stamping the frame when it is delivered keeps that
+        # simulator cost out of the daemon's staleness budget (the scene pose is then up to one
+        # render old: centimetres at patrol speed).
+        return dataclasses.replace(frame, t_s=self._pace.clock())
 
     def close(self) -> None:
         self._pace.opened = False

@@ -40,13 +40,32 @@ def camera_mount(cfg: Config):
     return Mount(c.mount_yaw_deg, c.mount_pitch_deg, c.mount_roll_deg, c.mount_x_m, c.mount_y_m, c.mount_z_m)
 
 
+def make_world(cfg: Config):
+    """The simulated world that 'sim' sources share (None when no source is simulated)."""
+    if "sim" not in (cfg.camera.source, cfg.rangefinder.source):
+        return None
+    if cfg.camera.sim_scene == "simple":
+        from sitl.simple_world import SimpleWorld
+        return SimpleWorld()
+    from sitl.sources import SimWorld
+    r = cfg.rangefinder
+    from ..frame import Mount
+    return SimWorld(cfg.camera.sim_scene, lux=cfg.camera.sim_light_lux, resolution=cfg.camera.resolution,
+                    camera_mount=camera_mount(cfg), lidar_mount=Mount(x_m=r.mount_x_m, y_m=r.mount_y_m,
+                                                                     z_m=r.mount_z_m),
+                    lidar_orientation=r.orientation)
+
+
 def open_depth_source(cfg: Config, clock=time.monotonic, world=None) -> DepthSource:
-    """The depth source named by ``camera.source``; ``world`` feeds the 'sim' source."""
+    """The depth source named by ``camera.source``; ``world`` (see make_world) feeds 'sim'."""
     name = cfg.camera.source
     if name == "sim":
+        world = world or make_world(cfg)
         from sitl.simple_world import SimpleDepthSource, SimpleWorld
-        return SimpleDepthSource(world or SimpleWorld(), fps=cfg.camera.fps, clock=clock,
-                                 mount=camera_mount(cfg))
+        if isinstance(world, SimpleWorld):
+            return SimpleDepthSource(world, fps=cfg.camera.fps, clock=clock, mount=camera_mount(cfg))
+        from sitl.sources import SimDepthSource
+        return SimDepthSource(world, fps=cfg.camera.fps, clock=clock)
     if name == "zed":
         from .zed import ZedSource
         return ZedSource(cfg.camera, clock)
@@ -65,9 +84,14 @@ def open_range_source(cfg: Config, clock=time.monotonic, link=None, world=None) 
     if r.source == "none":
         return None
     if r.source == "sim":
+        world = world or make_world(cfg)
         from sitl.simple_world import SimpleRangeSource, SimpleWorld
-        return SimpleRangeSource(world or SimpleWorld(), rate_hz=r.rate_hz, clock=clock, min_cm=r.min_cm,
-                                 max_cm=r.max_cm, sensor_id=r.sensor_id)
+        if isinstance(world, SimpleWorld):
+            return SimpleRangeSource(world, rate_hz=r.rate_hz, clock=clock, min_cm=r.min_cm,
+                                     max_cm=r.max_cm, sensor_id=r.sensor_id)
+        from sitl.sources import SimRangeSource
+        return SimRangeSource(world, rate_hz=r.rate_hz, clock=clock, min_cm=r.min_cm, max_cm=r.max_cm,
+                              sensor_id=r.sensor_id)
     if r.source == "lidarlite":
         from .lidarlite import LidarLiteSource
         return LidarLiteSource(r, clock)
