@@ -55,7 +55,14 @@ def test_fake_v3_has_no_repeated_start_but_v4_does():
         data = bus.read_i2c_block_data(0x62, reg, 2)         # combined write+read
         cm = (data[0] << 8 | data[1]) if model == "v3" else (data[1] << 8 | data[0])
         assert (cm == 512) is expect_right
-        assert dev.combined_transactions == 1
+        w, r = i2c_msg.write(0x62, [reg]), i2c_msg.read(0x62, 2)       # the same through i2c_rdwr
+        bus.write_byte(0x62, 0x01)
+        bus.read_byte(0x62)
+        bus.i2c_rdwr(w, r)
+        data = list(r)
+        cm = (data[0] << 8 | data[1]) if model == "v3" else (data[1] << 8 | data[0])
+        assert (cm == 512) is expect_right
+        assert dev.combined_transactions == 2
 
 
 def test_fake_reset_nacks_and_is_unavailable_for_22_ms():
