@@ -194,8 +194,14 @@ class Daemon:
                 now_s = self.clock()
                 if self.recorder is not None:   # exactly the arguments of the call, for replay
                     self.recorder.input_frame(frame, attitude, rng, now_s, autopilot)
-                result = self.pipeline.on_frame(frame, attitude, rng, now_s)
+                try:
+                    result = self.pipeline.on_frame(frame, attitude, rng, now_s)
+                except Exception as exc:  # noqa: BLE001 - one bad frame: count it, take the next
+                    result = None
+                    self._error("pipeline", exc)
             self.stats.frames += 1
+            if result is None:
+                continue
             if result.refused:
                 self.stats.frames_refused += 1
                 self._event("frame_refused", reason=result.refused, seq=frame.seq)

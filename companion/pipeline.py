@@ -144,7 +144,7 @@ class Pipeline:
         if reason is not None:
             self.frames_refused += 1
             return FrameResult(frame.t_s, None, None, refused=reason)
-        self._last_frame_t_s = frame.t_s
+        capture_t_s = frame.t_s
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
 
@@ -170,6 +170,9 @@ class Pipeline:
                                                    exclude_mask=exclude)
         t3 = time.perf_counter()
         timings["geometry"] = (t3 - t2) * 1e3
+        # Fresh only once the frame made it through every stage: a stage that raises on
+        # every frame must let the depth go stale (unknown, CRITICAL), not look healthy.
+        self._last_frame_t_s = capture_t_s
 
         obstacle = None
         age_s = now_s - frame.t_s
