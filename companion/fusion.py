@@ -29,9 +29,12 @@ Forward laser (``'forward'``). The beam's hit point, from the laser's position a
 to one pixel through the camera mount; the median camera depth in a small window there over the
 beam's true Z is a direct scale ratio (no offset).
 
-Raw estimates are smoothed with a first-order filter (time constant ``fusion.smoothing_s``, weighted
-by the estimate's quality); the first good estimate is taken directly. An estimate that jumps away
-from a confident filtered value by more than ``GATE`` is refused as a disagreement.
+Raw estimates are smoothed by a scalar Kalman filter per parameter: the first good estimate is taken
+directly (fast acquisition, low trust), later ones are averaged in with a measurement noise from the
+fit's quality and the observed frame-to-frame scatter (low light), and a random-walk process noise
+sized so that at nominal noise the filter is a first-order lag of ``fusion.smoothing_s``. The
+confidence comes from the filter's variance. An estimate that jumps away from a confident value by
+more than ``GATE`` (or four standard deviations, whichever is larger) is refused as a disagreement.
 
 Health states (``FusionResult.state``; ``reason`` says why in words):
 - ``fused``    the laser is fresh and valid and the scale was (re)estimated on this frame;
