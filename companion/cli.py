@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("companion.replay", "re-run the pipeline on a recorded run and compare its messages"),
     "train": ("companion.train", "train a depth enhancer and ship its weights with a model card"),
     "eval": ("companion.evaluate", "score depth enhancers against ground truth (Middlebury or simulated)"),
+    "bench": ("companion.bench", "measure the per-frame path: frames/s, latency, stages, memory, model speed-up"),
+    "export": ("companion.export", "export a learned enhancer to ONNX and check it gives the same depth"),
     "dataset": ("sitl.dataset", "generate simulated low-light / ground-truth training pairs (.npz)"),
 }
 
