@@ -209,6 +209,11 @@ class Daemon:
             self.stats.stage_ms = result.timings_ms
             self.stats.last_fusion, self.stats.last_scale = result.fusion_state, result.scale
             if result.obstacle is not None:
+                if self.link.status().autopilot != autopilot:
+                    # the autopilot was first heard while this frame was processed: its layout
+                    # was chosen without knowing it (PX4 misreads 'fov'); the next frame is right
+                    self._event("frame_dropped", reason="autopilot identified meanwhile", seq=frame.seq)
+                    continue
                 if self._send("OBSTACLE_DISTANCE", result.obstacle):
                     self.stats.obstacle_sent += 1
                 self.stats.latencies_ms.append((self.clock() - frame.t_s) * 1e3)
