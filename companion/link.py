@@ -89,7 +89,7 @@ _ECHO_MAX_AGE_S = 2.0
 _REBOOT_BACKSTEP_MS = 100    # time_boot_ms stepping back by more than this = the autopilot rebooted
 _HISTORY_S = 5.0
 _BACKOFF_FIRST_S = 0.1
-_BACKOFF_MAX_S = 5.0
+_BACKOFF_MAX_S = 1.0         # reopening a port costs nothing; the autopilot is back within 1 s of it
 
 
 # ---------------------------------------------------------------------------

@@ -138,3 +138,72 @@ def test_garbage_other_systems_and_unknown_messages_on_the_same_port():
     assert len(during) >= 30                                      # kept flowing (about 30 Hz for 2.5 s)
     assert all(m.get_srcSystem() == 1 for _, m in obstacles)
     assert violations == [], violations[:5]
+
+
+def test_serial_port_vanishes_and_returns_while_the_other_stages_keep_going(tmp_path):
+    """The pseudo-terminal pair is torn down and recreated under the same name (USB unplugged)."""
+    import os
+
+    from tests.test_serial_pty import Master
+
+    dev = tmp_path / "ttyACM-autopilot"
+    master = Master()
+    os.symlink(master.slave_name, dev)
+    cfg = sim_cfg(0, **{"link.url": f"{dev},921600"})
+    daemon, thread = start_daemon(cfg, 9.0)
+    stop = threading.Event()
+    box = {"m": master}
+
+    def autopilot():                      # heartbeat at 1 Hz and read whatever comes back
+        next_hb = 0.0
+        while not stop.is_set():
+            m = box["m"]
+            if m is not None and time.monotonic() >= next_hb:
+                try:
+                    m.heartbeat()
+                except OSError:
+                    pass
+                next_hb = time.monotonic() + 1.0
+            if m is not None:
+                try:
+                    m.pump(0.05, lambda: False)
+                except OSError:
+                    time.sleep(0.05)
+            else:
+                time.sleep(0.05)
+
+    pump = threading.Thread(target=autopilot, daemon=True)
+    pump.start()
+    try:
+        assert wait_for(lambda: master.of("OBSTACLE_DISTANCE"), 4.0), "no traffic over the pty"
+        box["m"] = None
+        master.close()                    # unplugged: reads on the slave fail
+        assert wait_for(lambda: daemon.link.status().port_errors >= 1, 3.0)
+        frames0, range0 = daemon.stats.frames, daemon._latest_range.t_s
+        time.sleep(1.5)                   # the port stays gone for a while
+        frames_gone = daemon.stats.frames - frames0
+        range_gone = daemon._latest_range.t_s - range0
+        t_back = time.monotonic()
+        m2 = Master()
+        dev.unlink()
+        os.symlink(m2.slave_name, dev)
+        box["m"] = m2
+        assert wait_for(lambda: daemon.link.status().reconnects >= 1, 6.0)
+        assert wait_for(lambda: m2.of("OBSTACLE_DISTANCE"), 4.0)
+        recovery_s = time.monotonic() - t_back
+        assert wait_for(lambda: m2.of("HEARTBEAT"), 2.5)
+        assert stages_alive(daemon)
+        st = daemon.link.status()
+    finally:
+        daemon.request_stop()
+        thread.join(5)
+        stop.set()
+        pump.join(2)
+        if box["m"] is not None:
+            box["m"].close()
+    print(f"serial: {frames_gone} frames and {range_gone:.2f} s of laser while the port was gone; "
+          f"reconnected and sending {recovery_s:.2f} s after it came back; {st.port_errors} port errors, "
+          f"{st.reconnects} reconnects")
+    assert not thread.is_alive() and daemon.stats.errors == {}
+    assert frames_gone >= 20 and range_gone >= 1.0     # camera and laser never waited for the port
+    assert m2.of("DISTANCE_SENSOR") and recovery_s < 2.0
