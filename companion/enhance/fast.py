@@ -253,9 +253,11 @@ def check_frame(height: int = 360, width: int = 640, seed: int = 7) -> tuple[np.
     rng = np.random.default_rng(seed)
     rows = np.linspace(20.0, 0.5, height, dtype=np.float32)[:, None]
     depth = np.repeat(rows, width, axis=1)
-    for _ in range(12):
-        y, x = int(rng.integers(0, height - 40)), int(rng.integers(0, width - 60))
-        depth[y:y + int(rng.integers(20, 120)), x:x + int(rng.integers(30, 200))] = rng.uniform(0.6, 15.0)
+    for _ in range(12):    # blocks of 1/18..1/3 of the frame (sizes scale with it)
+        y, x = int(rng.integers(0, max(1, height - height // 9))), int(rng.integers(0, max(1, width - width // 10)))
+        bh = int(rng.integers(max(1, height // 18), max(2, height // 3)))
+        bw = int(rng.integers(max(1, width // 21), max(2, width // 3)))
+        depth[y:y + bh, x:x + bw] = rng.uniform(0.6, 15.0)
     depth *= 1.0 + 0.02 * rng.standard_normal(depth.shape).astype(np.float32)
     depth[rng.random(depth.shape) < 0.05] = np.nan
     depth[rng.random(depth.shape) < 0.002] = np.inf
