@@ -1,0 +1,75 @@
+"""Soak: `companion run` (simulated camera and laser, recording on) against the fake autopilot
+for 60 s in CI, sampling its RSS: zero errors, no contract violation, memory growth < 5 MB
+after warm-up.
+
+The long version (docs/reliability.md) is the same test for longer, frames recorded too:
+    COMPANION_SOAK_S=1800 COMPANION_SOAK_FRAMES=1 pytest tests/test_soak.py -s
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+from sitl.fake_autopilot import FakeAutopilot
+from tests.test_daemon import free_port
+from tests.test_process import run_dirs
+
+SOAK_S = float(os.environ.get("COMPANION_SOAK_S", "60"))
+WARMUP_S = min(20.0, SOAK_S / 3)
+FRAMES = os.environ.get("COMPANION_SOAK_FRAMES", "0") == "1"
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def test_soak_memory_flat_and_no_errors(tmp_path):
+    port = free_port()
+    log_dir = tmp_path / "runs"
+    args = [sys.executable, "-m", "companion", "run", "--mavlink", f"udpout:127.0.0.1:{port}",
+            "--set", 'camera.source="sim"', "--set", 'rangefinder.source="sim"', "--set", 'enhancer.name="none"',
+            "--set", f'log.dir="{log_dir}"', "--set", f"log.replay_frames={'true' if FRAMES else 'false'}",
+            "--set", "log.disk_budget_mb=50", "--duration", str(SOAK_S), "--quiet"]
+    samples: list[tuple[float, float]] = []
+    with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", record_max=2000) as fake:
+        proc = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        t0 = time.monotonic()
+        try:
+            while proc.poll() is None:
+                mb = rss_mb(proc.pid)
+                if mb is not None:
+                    samples.append((time.monotonic() - t0, mb))
+                time.sleep(1.0)
+            out = proc.stdout.read().decode()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        summary = fake.summary()
+    assert proc.returncode == 0, out
+    base = [mb for t, mb in samples if WARMUP_S - 5 <= t <= WARMUP_S]
+    late = [mb for t, mb in samples if t > WARMUP_S]
+    growth = max(late) - min(base)
+    print(f"soak {SOAK_S:.0f} s: RSS {min(base):.1f} MB after warm-up, max {max(late):.1f} MB later, "
+          f"growth {growth:.2f} MB; samples (s, MB): "
+          + ", ".join(f"{t:.0f}:{mb:.1f}" for t, mb in samples[:: max(1, len(samples) // 12)]))
+    (run,) = run_dirs(log_dir)
+    events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+    errors = [e for e in events if e["kind"] in ("error", "start_failed")]
+    assert errors == [], errors[:5]
+    line = next(x for x in out.splitlines() if x.startswith("errors"))
+    assert line.split(None, 1)[1].strip() == "{}", line
+    stats = events[-1]["stats"]
+    assert events[-1]["kind"] == "stop" and stats["write_errors"] == 0 and stats["records_dropped"] == 0
+    assert summary["violations"] == []
+    assert summary["messages"]["OBSTACLE_DISTANCE"]["count"] > 15 * (SOAK_S - 5)
+    assert growth < 5.0, samples
