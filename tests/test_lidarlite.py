@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import random
+
 import pytest
+from hypothesis import given, settings, strategies as st
 from smbus2 import i2c_msg
 
 from companion.config import RangefinderConfig
@@ -215,3 +218,42 @@ def test_core_decoding_byte_order():
     assert v3.decode(bytes([0x81, 0x2c])).kind == "invalid"
     with pytest.raises(SourceError, match="model 'v5'"):
         LidarLiteCore("v5", 5, 4000)
+
+
+# --- properties ---------------------------------------------------------------------------------------
+FAULT = st.sampled_from(["none", "nack", "nack3", "bus", "spike", "invalid", "zeros", "busy", "no_return"])
+
+
+@settings(max_examples=60, deadline=None)
+@given(model=st.sampled_from(["v3", "v3hp", "v4"]), faults=st.lists(FAULT, min_size=1, max_size=30),
+       seed=st.integers(0, 99))
+def test_any_fault_sequence_yields_only_sane_samples(model, faults, seed):
+    """Whatever the bus does, read() returns a sane sample or None, never garbage, never a crash."""
+    rnd = random.Random(seed)
+    state = {"none_return": False}
+    src, dev, bus, clock = make(model, range_m_fn=lambda t: None if state["none_return"] else 1.5 + 0.3 * (t % 2))
+    for fault in faults:
+        state["none_return"] = fault == "no_return"
+        dev.busy_stuck = fault == "busy"
+        dev.stuck_zero = fault == "zeros"
+        dev.spike_prob = 1.0 if fault == "spike" else 0.0
+        dev.spike_cm = rnd.choice([0x10, 900, 3900])
+        if fault == "nack":
+            dev.nack_next = 1
+        elif fault == "nack3":
+            dev.nack_next = 3
+        elif fault == "bus":
+            dev.bus_fault_next = rnd.randint(1, 4)
+        elif fault == "invalid":
+            dev.invalid_high_next = 1
+        s = src.read(0.2)
+        if s is None:
+            continue
+        assert s.source == "lidarlite" and s.orientation == 25
+        assert s.min_cm == 5 and s.max_cm == (1000 if model == "v4" else 4000)
+        assert 0 <= s.signal_quality <= 100
+        if s.range_cm is None:
+            assert s.signal_quality == 1 and not s.valid
+        else:
+            assert 2 <= s.range_cm < 0x8000
+    assert dev.combined_transactions == 0
