@@ -99,6 +99,7 @@ class Pipeline:
         self._layout_cache: dict = {}
         self._last_frame_t_s: float | None = None
         self._last_sent_t_s: float | None = None     # capture time of the last frame sent
+        self._last_time_usec = 0
         self._send_tokens = 2.0                      # rate cap: a token bucket of depth 2
         self._tokens_at_s: float | None = None
         self._stale_announced = False
@@ -180,7 +181,7 @@ class Pipeline:
             pass  # too old already: never sent as fresh; the watchdog handles staleness
         elif self._take_send_token(now_s):
             obstacle = messages.obstacle_distance_kwargs(distances, layout, self.cfg.obstacle,
-                                                         int(round(frame.t_s * 1e6)))
+                                                         self._stamp_us(frame.t_s))
             self._last_sent_t_s = frame.t_s
             self._stale_announced = False
         timings["encode"] = (time.perf_counter() - t3) * 1e3
@@ -206,7 +207,15 @@ class Pipeline:
         layout = next(iter(self._layout_cache.values()), None)
         if layout is None:
             return None
-        return messages.unknown_obstacle_kwargs(layout, self.cfg.obstacle, int(round(now_s * 1e6)))
+        return messages.unknown_obstacle_kwargs(layout, self.cfg.obstacle, self._stamp_us(now_s))
+
+    def _stamp_us(self, t_s: float) -> int:
+        """time_usec for the next OBSTACLE_DISTANCE: the capture time, but strictly rising.
+        The all-unknown message is stamped when it is decided; a frame captured just before
+        that and processed just after must not step time backwards."""
+        us = max(int(round(t_s * 1e6)), self._last_time_usec + 1)
+        self._last_time_usec = us
+        return us
 
     def depth_fresh(self, now_s: float) -> bool:
         t = self._last_frame_t_s

@@ -114,3 +114,10 @@ def test_a_lost_laser_makes_the_heartbeat_critical_and_a_pixhawk_laser_is_not_ec
 
 def test_a_zero_capture_time_is_refused_not_raised(core):
     assert "positive" in core.on_frame(frame(0.0), None, None, 0.01).refused
+
+
+def test_time_usec_never_steps_back_after_the_unknown_message(core):
+    core.on_frame(frame(1.0), None, None, 1.01)
+    unknown = core.on_tick(1.25)
+    late = core.on_frame(frame(1.245, 2), None, None, 1.26)   # captured before, processed after
+    assert late.obstacle["time_usec"] > unknown["time_usec"]
