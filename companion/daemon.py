@@ -209,10 +209,12 @@ class Daemon:
             self.stats.stage_ms = result.timings_ms
             self.stats.last_fusion, self.stats.last_scale = result.fusion_state, result.scale
             if result.obstacle is not None:
-                if self.link.status().autopilot != autopilot:
-                    # the autopilot was first heard while this frame was processed: its layout
-                    # was chosen without knowing it (PX4 misreads 'fov'); the next frame is right
-                    self._event("frame_dropped", reason="autopilot identified meanwhile", seq=frame.seq)
+                if self.pipeline.layout_kind == "fov" and (
+                        autopilot != "ardupilot" or self.link.status().autopilot != "ardupilot"):
+                    # narrow 'fov' elements only to an autopilot known to be ArduPilot: PX4 reads
+                    # past them, and it may be identified while this frame is processed
+                    self._event("frame_dropped", reason="fov layout before ArduPilot was heard",
+                                seq=frame.seq)
                     continue
                 if self._send("OBSTACLE_DISTANCE", result.obstacle):
                     self.stats.obstacle_sent += 1

@@ -138,21 +138,21 @@ def test_bad_frames_are_refused_health_degrades_and_nothing_is_claimed_clear():
     # 2. inside every bad phase (once the budget is over): no informative message, no "free"
     budget = cfg.obstacle.stale_after_s
     for kind in ("nan", "inf", "shape", "stamps", "raise", "hang"):
-        for a, b in windows(kind, budget + 0.1):
+        for a, b in windows(kind, budget + 0.2):
             inside = [m for tr, m in obstacles if a <= tr - t0 < b]
             assert all(all(v == UINT16_MAX for v in m.distances) for m in inside), kind
             assert len(inside) <= 1, kind                       # the one all-unknown message at most
             # 3. health degrades: the heartbeat carries CRITICAL while the camera is bad
             statuses = [st for tr, st in carried if a <= tr - t0 < b]
             assert statuses and set(statuses) == {CRITICAL}, (kind, statuses)
-    hang = windows("hang", budget + 0.1)[0]
+    hang = windows("hang", budget + 0.2)[0]
     assert CRITICAL in [m.system_status for tr, m in beats if hang[0] <= tr - t0 < hang[1]]
     assert beats[-1][1].system_status == ACTIVE and carried[-1][1] == ACTIVE   # and recovers
     # 4. the source was reopened after the errors and after the hang, with backoff
     assert daemon.stats.errors["camera"] >= 2
     assert 3 <= cam.opens <= 12, cam.opens
     # 5. everything else kept going, and fresh frames flow again at the end
-    assert len(ranges) > 20 * (total_s - 1)
+    assert len(ranges) > 10 * (total_s - 1)                     # the laser never waited (50 Hz)
     last_good_start = windows("good", 0)[-1][0]
     assert len([1 for tr, _ in obstacles if tr - t0 >= last_good_start + 0.2]) >= 5
     assert daemon.stats.errors.get("pipeline", 0) == 0

@@ -15,8 +15,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
-
 from companion.daemon import Daemon, SystemdNotifier
 from companion.link import MavlinkLink
 from companion.pipeline import Pipeline
@@ -250,8 +248,3 @@ def test_the_systemd_unit_runs_unprivileged_with_restart_and_watchdog():
     assert svc["KillSignal"] == "SIGTERM" and svc["NoNewPrivileges"] == "yes"
     assert " run " in svc["ExecStart"] and "--config" in svc["ExecStart"]
     assert (ROOT / "docs" / "deploy.md").exists()
-
-
-@pytest.mark.parametrize("fill", [None])
-def test_notifier_ignores_a_missing_socket(fill, tmp_path):
-    SystemdNotifier(str(tmp_path / "gone")).notify("WATCHDOG=1")

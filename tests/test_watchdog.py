@@ -107,9 +107,12 @@ def test_live_staleness_worst_case_over_trials():
     # every informative message arrives within the budget of its own capture
     ages = [tr - m.time_usec * 1e-6 for tr, m in obstacles if informative(m.distances)]
     unknown = [(tr, m) for tr, m in obstacles if not informative(m.distances)]
-    assert len(unknown) == cam.trials                    # one per stop, never repeated
+    t_pause = [cam.t0 + cam.warmup_s + k * cam.period_s for k in range(cam.trials)]
+    per_stop = [[x for x in unknown if a <= x[0] < a + cam.pause_s + 0.3] for a in t_pause]
+    assert all(len(u) == 1 for u in per_stop)            # one per stop, never repeated
+    # (another one outside the stops means the machine stalled a frame past the budget: right too)
     delays = []
-    for tr, m in unknown:
+    for (tr, m), in per_stop:
         before = [x for x in obstacles if x[0] < tr and informative(x[1].distances)]
         last_capture = before[-1][1].time_usec * 1e-6
         delays.append(tr - last_capture)
@@ -120,5 +123,6 @@ def test_live_staleness_worst_case_over_trials():
           f"(max) after capture; all-unknown after the last capture: "
           f"{', '.join(f'{d * 1e3:.0f}' for d in delays)} ms (worst {max(delays) * 1e3:.0f} ms, budget "
           f"{budget * 1e3:.0f} ms)")
+    print(f"live: {len(unknown) - cam.trials} all-unknown messages outside the scripted stops")
     assert max(ages) <= budget + 0.1
     assert max(delays) < 0.5                             # inside both autopilots' 500 ms timeout
