@@ -13,12 +13,12 @@ the other sitl modules; this one is cheap enough to run at camera rate.
 from __future__ import annotations
 
 import math
-import threading
 import time
 
 import numpy as np
 
 from companion.frame import DepthFrame, Intrinsics, Mount, RangeSample
+from companion.sources.pacing import Pacer
 
 ZED_640x360 = Intrinsics(fx=264.0 * 640 / 672, fy=264.0 * 640 / 672, cx=319.5, cy=179.5,
                          width=640, height=360, baseline_m=0.12)
@@ -86,23 +86,20 @@ class SimpleDepthSource:
 
     def __init__(self, world: SimpleWorld, fps: float = 30.0, clock=time.monotonic,
                  mount: Mount = Mount(x_m=0.1), sleep=time.sleep):
-        self.world, self.period_s, self.clock, self.mount, self.sleep = world, 1.0 / fps, clock, mount, sleep
+        self.world, self.clock, self.mount = world, clock, mount
+        self._pace = Pacer(fps, clock, sleep)
         self._seq = 0
-        self._next_s = None
         self._t0_s = None
 
     def open(self) -> None:
-        self._t0_s = self._next_s = self.clock()
+        self._t0_s = self.clock()
+        self._pace.reset()
 
     def read(self, timeout_s: float) -> DepthFrame | None:
-        wait = self._next_s - self.clock()
-        if wait > timeout_s:
-            self.sleep(timeout_s)
+        if not self._pace.wait(timeout_s):
             return None
-        if wait > 0:
-            self.sleep(wait)
         t_s = self.clock()
-        self._next_s = max(self._next_s + self.period_s, t_s)
+        self._pace.mark(t_s)
         self._seq += 1
         depth = self.world.camera_depth_m(t_s - self._t0_s, self._seq)
         return DepthFrame(t_s=t_s, depth_m=depth, intrinsics=self.world.intrinsics, mount=self.mount,
@@ -119,24 +116,19 @@ class SimpleRangeSource:
 
     def __init__(self, world: SimpleWorld, rate_hz: float = 50.0, clock=time.monotonic,
                  min_cm: int = 5, max_cm: int = 4000, sensor_id: int = 1, sleep=time.sleep):
-        self.world, self.period_s, self.clock, self.sleep = world, 1.0 / rate_hz, clock, sleep
+        self.world, self.clock = world, clock
         self.min_cm, self.max_cm, self.sensor_id = min_cm, max_cm, sensor_id
+        self._pace = Pacer(rate_hz, clock, sleep)
         self._seq = 0
-        self._next_s = None
-        self._lock = threading.Lock()
 
     def open(self) -> None:
-        self._next_s = self.clock()
+        self._pace.reset()
 
     def read(self, timeout_s: float) -> RangeSample | None:
-        wait = self._next_s - self.clock()
-        if wait > timeout_s:
-            self.sleep(timeout_s)
+        if not self._pace.wait(timeout_s):
             return None
-        if wait > 0:
-            self.sleep(wait)
         t_s = self.clock()
-        self._next_s = max(self._next_s + self.period_s, t_s)
+        self._pace.mark(t_s)
         self._seq += 1
         return RangeSample(t_s=t_s, range_cm=self.world.range_cm(t_s, self._seq), min_cm=self.min_cm,
                            max_cm=self.max_cm, orientation=25, signal_quality=0,

@@ -23,6 +23,7 @@ import numpy as np
 
 from companion.errors import SourceError
 from companion.frame import DepthFrame, Mount, RangeSample
+from companion.sources.pacing import Pacer
 
 from .camera import StereoCamera
 from .lidar import LidarFaults, LidarLite, to_range_sample
@@ -85,30 +86,22 @@ class SimWorld:
 
 
 class _Paced:
-    """Waits on ``clock`` until the next sample time; returns False on timeout."""
+    """A Pacer that also refuses reads before open(); ``wait`` gives the delivery time or None."""
 
     def __init__(self, rate_hz: float, clock) -> None:
         if not rate_hz > 0:
             raise SourceError(f"simulated source rate {rate_hz!r} Hz: must be positive")
-        self.period_s = 1.0 / rate_hz
+        self.pacer = Pacer(rate_hz, clock)
         self.clock = clock
-        self.next_s: float | None = None
         self.opened = False
 
     def wait(self, timeout_s: float) -> float | None:
         if not self.opened:
             raise SourceError("simulated source read before open()")
-        now = self.clock()
-        if self.next_s is None:
-            self.next_s = now
-        wait_s = self.next_s - now
-        if wait_s > timeout_s:
-            time.sleep(max(timeout_s, 0.0))
+        if not self.pacer.wait(timeout_s):
             return None
-        if wait_s > 0:
-            time.sleep(wait_s)
         t = self.clock()
-        self.next_s = max(self.next_s + self.period_s, t)   # no burst to catch up after a stall
+        self.pacer.mark(t)
         return t
 
 

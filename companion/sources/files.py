@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .pacing import Pacer
 from ..config import CameraConfig
 from ..errors import SourceError
 from ..frame import DepthFrame, Intrinsics, Mount
@@ -147,7 +148,6 @@ class FilesSource:
         self.finished = False
         self._files: list[Path] = []
         self._i = 0
-        self._next_t: float | None = None
 
     def open(self) -> None:
         if self.folder is None:
@@ -159,7 +159,7 @@ class FilesSource:
         fps = side.get("fps", self.cfg.fps)
         if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps <= 1000:
             raise SourceError(f"intrinsics file in '{self.folder}': key 'fps' = {fps!r} must be a positive number")
-        self.period_s = 1.0 / float(fps)
+        self._pace = Pacer(float(fps), self.clock, self.sleep)
         self.png_scale_m = float(side.get("png_depth_scale_m", 0.001))
         ddir = self.folder / "depth"
         if not ddir.is_dir():
@@ -167,7 +167,7 @@ class FilesSource:
         self._files = sorted(p for p in ddir.iterdir() if p.suffix.lower() in DEPTH_EXTS)
         if not self._files:
             raise SourceError(f"depth folder '{ddir}' holds no {', '.join(DEPTH_EXTS)} files")
-        self._i, self.finished, self._next_t = 0, False, None
+        self._i, self.finished = 0, False
         self.out_w, self.out_h = output_size(self.cfg)
         self.out_intrinsics = self.intrinsics.scaled(self.out_w, self.out_h)
         self.mount = mount_of(self.cfg)
@@ -197,12 +197,8 @@ class FilesSource:
         if self._i >= len(self._files):
             self.finished = True
             return None
-        now = self.clock()
-        if self._next_t is not None and self._next_t > now:
-            if self._next_t - now > timeout_s:
-                self.sleep(max(0.0, timeout_s))
-                return None
-            self.sleep(self._next_t - now)
+        if not self._pace.wait(timeout_s):
+            return None
         path = self._files[self._i]
         depth = load_depth(path, self.png_scale_m)
         if depth.shape != (self.intrinsics.height, self.intrinsics.width):
@@ -211,9 +207,7 @@ class FilesSource:
         if depth.shape != (self.out_h, self.out_w):
             depth = cv2.resize(depth, (self.out_w, self.out_h), interpolation=cv2.INTER_NEAREST)
         t_s = self.clock()
-        self._next_t = (self._next_t if self._next_t is not None else t_s) + self.period_s
-        if self._next_t < t_s - self.period_s:      # fell far behind: do not burst to catch up
-            self._next_t = t_s + self.period_s
+        self._pace.mark(t_s)
         seq = self._i
         self._i += 1
         return DepthFrame(t_s, depth, self.out_intrinsics, self.mount, "files", seq,

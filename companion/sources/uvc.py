@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .pacing import Pacer
 from ..config import CameraConfig
 from ..errors import SourceError, SourceUnavailable
 from ..frame import DepthFrame, Intrinsics
@@ -210,7 +211,6 @@ class UvcSource:
                                    min_depth_m=cfg.min_depth_m, max_depth_m=cfg.max_depth_m)
         self.matcher = StereoMatcher(params)
         self.mount = mount_of(cfg)
-        self._next_t: float | None = None
 
     # --- opening -----------------------------------------------------------------------------
     def _describe(self) -> str:
@@ -248,9 +248,10 @@ class UvcSource:
             self._cap = self._open_capture()
         else:
             self._is_file = not self._live
-        self.finished, self.seq, self._next_t, self._fails, self._pending = False, 0, None, 0, None
+        self.finished, self.seq, self._fails, self._pending = False, 0, 0, None
         fps = self._cap.get(cv2.CAP_PROP_FPS) if self._is_file else 0.0
-        self.period_s = 1.0 / (fps if fps and 0 < fps <= 1000 else self.cfg.fps)
+        # A video file plays at its own rate; a live device is paced by the camera itself.
+        self._pace = Pacer(fps if fps and 0 < fps <= 1000 else self.cfg.fps, self.clock, self.sleep)
         # A wrong mode or a corrupt calibration fails here, at open, not on the first frame.
         if self._is_file:
             self._pending = self._grab(self.clock() + 1.0)
@@ -299,19 +300,15 @@ class UvcSource:
             raise SourceError(f"{self._describe()}: read() before open()")
         if self.finished:
             return None
-        now = self.clock()
-        deadline = now + timeout_s
-        if self._is_file and self._next_t is not None and self._next_t > now:
-            if self._next_t > deadline:
-                self.sleep(max(0.0, timeout_s))
-                return None
-            self.sleep(self._next_t - now)
+        deadline = self.clock() + timeout_s
+        if self._is_file and not self._pace.wait(timeout_s):
+            return None
         frame, self._pending = (self._pending, None) if self._pending is not None else (self._grab(deadline), None)
         if frame is None:
             return None
         t_s = self.clock()
         if self._is_file:
-            self._next_t = max((self._next_t or t_s) + self.period_s, t_s)
+            self._pace.mark(t_s)
         left_raw, right_raw = split_side_by_side(frame, self._describe())
         rect = self._rectifier_for((left_raw.shape[1], left_raw.shape[0]))
         left, right = rect.rectify(left_raw, right_raw)
