@@ -112,3 +112,45 @@ class Attitude:
     roll_rad: float
     pitch_rad: float
     yaw_rad: float = 0.0
+
+
+# --- rotations: the conventions above, in one place ------------------------------------------
+# Each returns parent_from_child as a 3x3 float64 matrix (right-handed, FRD).
+
+BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+"""Optical x (right) -> body y, optical y (down) -> body z, optical z (forward) -> body x."""
+
+
+def rot_x(a_rad: float) -> np.ndarray:
+    c, s = math.cos(a_rad), math.sin(a_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a_rad: float) -> np.ndarray:
+    c, s = math.cos(a_rad), math.sin(a_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a_rad: float) -> np.ndarray:
+    c, s = math.cos(a_rad), math.sin(a_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Rz(yaw) @ Ry(pitch) @ Rx(roll): aerospace Euler angles, parent_from_child."""
+    return rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+
+
+def body_from_mount(mount: Mount) -> np.ndarray:
+    """The mount's rotation (yaw, then pitch, then roll) from the sensor's FRD axes to the body."""
+    return rot_zyx(math.radians(mount.roll_deg), math.radians(mount.pitch_deg), math.radians(mount.yaw_deg))
+
+
+def body_from_camera(mount: Mount) -> np.ndarray:
+    """Camera optical-frame vectors to body FRD."""
+    return body_from_mount(mount) @ BODY_FROM_OPTICAL
+
+
+def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """Body vectors to the yaw-free levelled frame (x forward, z down)."""
+    return rot_y(pitch_rad) @ rot_x(roll_rad)

@@ -58,7 +58,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import CameraConfig, FusionConfig, RangefinderConfig
-from .frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample
+from .frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample, body_from_camera, level_from_body
 
 STATES = ("fused", "holding", "disagree", "unfused")
 
@@ -81,38 +81,6 @@ MIN_TILT_UPDATE_DEG = 0.75  # smaller turns of the ground normal are not applied
 MIN_TILT_INLIERS_FRAC = 0.2 # ... and only with at least this fraction of FIT_SAMPLES as ground inliers
 REFINE_TILT_DEG = 0.1       # once on a slope, the normal is refined while it still turns by this
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-# Camera optical axes expressed in the body frame for a zero mount: x_cam = right (body y),
-# y_cam = down (body z), z_cam = forward (body x).
-_CAM_TO_BODY_ZERO = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
-
-def body_from_camera(mount: Mount) -> np.ndarray:
-    """3x3 rotation taking camera-frame vectors to the body (FRD) frame."""
-    r = (rot_z(math.radians(mount.yaw_deg)) @ rot_y(math.radians(mount.pitch_deg))
-         @ rot_x(math.radians(mount.roll_deg)))
-    return r @ _CAM_TO_BODY_ZERO
-
-
-def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
-    """3x3 rotation taking body vectors to a yaw-free level frame (x forward, z down)."""
-    return rot_y(pitch_rad) @ rot_x(roll_rad)
 
 
 def ground_plane_camera(range_m: float, roll_rad: float, pitch_rad: float, laser_pos_b: np.ndarray,

@@ -55,7 +55,7 @@ import numpy as np
 
 from .config import ObstacleConfig
 from .errors import ConfigError, SourceError
-from .frame import Intrinsics, Mount
+from .frame import Intrinsics, Mount, body_from_mount, level_from_body, rot_z
 
 __all__ = [
     "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
@@ -116,34 +116,6 @@ def _wrap180(deg):
     return 180.0 - np.mod(180.0 - np.asarray(deg, dtype=np.float64), 360.0)
 
 
-# --- rotations (FRD, right-handed, positive angles as in companion/frame.py) ---------
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _mount_matrix(mount: Mount) -> np.ndarray:
-    """Body-from-camera-FRD rotation: yaw, then pitch, then roll."""
-    return (_rz(math.radians(mount.yaw_deg)) @ _ry(math.radians(mount.pitch_deg))
-            @ _rx(math.radians(mount.roll_deg)))
-
-
-def _level_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
-    """Levelled-from-body rotation (the attitude without its yaw)."""
-    return _ry(pitch_rad) @ _rx(roll_rad)
-
-
-# --- layouts ---------------------------------------------------------------------------
 def camera_span_deg(intrinsics: Intrinsics, mount: Mount) -> tuple[float, float]:
     """(left, right) body-frame bearing of the image's outer pixel edges, degrees.
 
@@ -151,7 +123,7 @@ def camera_span_deg(intrinsics: Intrinsics, mount: Mount) -> tuple[float, float]
     left`` equals ``intrinsics.hfov_deg`` for a centred principal point and a
     level camera. ``left`` is wrapped to (-180, 180]; ``right > left``.
     """
-    r = _mount_matrix(mount)
+    r = body_from_mount(mount)
     bearings = []
     for u in (-0.5, intrinsics.width - 0.5):
         d = r @ np.array([1.0, (u - intrinsics.cx) / intrinsics.fx, 0.0])
@@ -286,7 +258,7 @@ class _TableBuilder:
         # (-180, 180] then needs no wrap-around, and f = bearing / increment + 36 is the
         # fractional element index (inside the layout iff 0 <= f < 72).
         mid_deg = layout.start_deg + layout.increment_deg * layout.count / 2.0
-        m = _rz(-math.radians(mid_deg)) @ _level_matrix(roll_rad, pitch_rad) @ _mount_matrix(mount)
+        m = rot_z(-math.radians(mid_deg)) @ level_from_body(roll_rad, pitch_rad) @ body_from_mount(mount)
         # The levelled direction per metre of Z is m @ (1, a_u, b_v): each component is
         # an outer sum of a row term and a column term (exact; no per-pixel matrix product).
         a = (np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx

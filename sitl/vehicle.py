@@ -19,28 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.frame import Mount
+from companion.frame import BODY_FROM_OPTICAL, Mount, body_from_mount, rot_zyx  # noqa: F401 (re-export)
 
 G_MPS2 = 9.80665
-
-# Columns: optical x (right) -> body y, optical y (down) -> body z, optical z (forward) -> body x.
-BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
-
-def rot_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """Rz(yaw) @ Ry(pitch) @ Rx(roll): parent_from_child for aerospace Euler angles (3x3)."""
-    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
-    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
-    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    return rz @ ry @ rx
-
-
-def body_from_mount(mount: Mount) -> np.ndarray:
-    return rot_zyx(math.radians(mount.roll_deg), math.radians(mount.pitch_deg), math.radians(mount.yaw_deg))
-
 
 @dataclass(frozen=True)
 class VehicleState:
