@@ -19,7 +19,9 @@ from tests.test_daemon import free_port
 from tests.test_process import run_dirs
 
 SOAK_S = float(os.environ.get("COMPANION_SOAK_S", "60"))
-WARMUP_S = min(20.0, SOAK_S / 3)
+# The allocator's per-thread arenas fill up to their working size over the first minutes (measured:
+# RSS rises ~5 MB over 5 min, then stays flat to the kB); a leak keeps growing after that.
+WARMUP_S = 20.0 if SOAK_S <= 120 else 300.0
 FRAMES = os.environ.get("COMPANION_SOAK_FRAMES", "0") == "1"
 
 
