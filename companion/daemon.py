@@ -114,6 +114,7 @@ class Daemon:
         self._core_lock = threading.Lock()
         self._health = None
         self._layout_override_logged = False
+        self._fov_drop_logged = False
         self.notifier = notifier or SystemdNotifier(None)
 
     # --- helpers -------------------------------------------------------------------
@@ -213,8 +214,10 @@ class Daemon:
                         autopilot != "ardupilot" or self.link.status().autopilot != "ardupilot"):
                     # narrow 'fov' elements only to an autopilot known to be ArduPilot: PX4 reads
                     # past them, and it may be identified while this frame is processed
-                    self._event("frame_dropped", reason="fov layout before ArduPilot was heard",
-                                seq=frame.seq)
+                    if not self._fov_drop_logged:     # once: a pinned sysid may wait long
+                        self._fov_drop_logged = True
+                        self._event("frame_dropped", reason="fov layout before ArduPilot was heard",
+                                    seq=frame.seq)
                     continue
                 if self._send("OBSTACLE_DISTANCE", result.obstacle):
                     self.stats.obstacle_sent += 1
