@@ -542,6 +542,10 @@ def table(res: dict) -> str:
              f"{env['torch_threads']}, bf16 hardware {env['bf16_hardware']})  commit {env['git_commit']}"
              f"{' (dirty)' if env['git_dirty'] else ''}  load {env['load_1min_start']} -> {env.get('load_1min_end')}",
              ""]
+    load = max(env["load_1min_start"], env.get("load_1min_end") or 0.0)
+    if env["cores"] and load > env["cores"]:
+        lines += [f"WARNING: load average {load:.1f} above the {env['cores']} cores: other processes shared the "
+                  f"CPU, so these times are not representative (docs/performance.md)", ""]
     full = res.get("full")
     if full:
         lines += [f"full path (real daemon, UDP to fake autopilot, enhancer '{full['enhancer']}'"

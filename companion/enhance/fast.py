@@ -333,12 +333,19 @@ def accelerate(arch: str, model: nn.Module, device: torch.device, prefer: str = 
         try:
             b = eager if name == "eager" else build_backend(name, arch, model, device)
             err = max_error_cm(ref, depth_of(arch, b(*inputs), inputs))
-            ms = float(np.median(time_ms(lambda: b(*inputs), repeats, device=device)))
+            b(*inputs)                                       # warm-up (oneDNN primitive creation)
         except (RuntimeError, ValueError) as exc:    # a kernel missing on this build/CPU: not a candidate
             tried[name] = {"ok": False, "error": str(exc)[:200]}
             continue
-        tried[name] = {"ms": ms, "max_error_cm": err, "ok": err <= TOLERANCE_CM}
+        tried[name] = {"max_error_cm": err, "ok": err <= TOLERANCE_CM}
         built[name] = b
+    # Timed round-robin, so that a load spike on a shared CPU hits every candidate alike.
+    times = {name: [] for name in built}
+    for _ in range(repeats):
+        for name, b in built.items():
+            times[name] += time_ms(lambda: b(*inputs), 1, warmup=0, device=device)
+    for name in built:
+        tried[name]["ms"] = float(np.median(times[name]))
     ok = [n for n in built if tried[n]["ok"]]
     if prefer != "auto" and prefer not in ok:
         log.warning("enhancer %s: backend %r %s; using 'eager'", arch, prefer,
