@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from pathlib import Path
 import statistics
 import sys
 import time
@@ -23,7 +24,7 @@ import time
 import cv2
 import numpy as np
 
-ZED_SAMPLE = "/work/shared/data/zed2i_depth_sample/zed_depth.npy"
+ZED_SAMPLE = str(Path(__file__).resolve().parents[2] / "shared" / "data" / "zed2i_depth_sample" / "zed_depth.npy")
 
 
 def depth_stats(depth_m: np.ndarray, fx: float, baseline_m: float = 0.12) -> dict:

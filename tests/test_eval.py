@@ -11,8 +11,9 @@ import pytest
 
 from companion.cli import main
 from companion.evaluate import BANDS, SectorSums, ScreenSums, band_metrics, window_mean
+from tests.conftest import SHARED_DATA
 
-MB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury2014"
+MB = SHARED_DATA / "middlebury2014"
 
 
 def test_band_metrics_by_hand():

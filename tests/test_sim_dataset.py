@@ -8,8 +8,9 @@ import pytest
 from companion.errors import ConfigError, DataError
 from sitl.dataset import generate, load_middlebury_pairs, load_sample, middlebury_scenes, read_pfm
 from sitl.sources import SimDepthSource, SimRangeSource, SimWorld
+from tests.conftest import SHARED_DATA
 
-MB = "/work/shared/data/middlebury2014"
+MB = str(SHARED_DATA / "middlebury2014")
 
 
 def test_generate_is_deterministic_and_complete(tmp_path):

@@ -11,6 +11,7 @@ from sitl.camera import HD720, RES_640x360, VGA, StereoCamera, intrinsics_for
 from sitl.raycast import cast, render
 from sitl.scene import get_scene, scene_from_dict
 from sitl.vehicle import BODY_FROM_OPTICAL, VehicleState, rot_zyx
+from tests.conftest import SHARED_DATA
 
 SMALL = Intrinsics(80.0, 80.0, 80.0, 45.0, 160, 90, 0.12)  # pixel (45, 80) is on the axis
 
@@ -118,7 +119,7 @@ def test_mount_offset_moves_the_camera():
 
 
 def test_real_image_texture_and_capture_determinism():
-    path = "/work/shared/data/middlebury2014/Teddy/im0.png"
+    path = str(SHARED_DATA / "middlebury2014" / "Teddy" / "im0.png")
     scene = _scene({"kind": "plane", "point": [3, 0, -1], "normal": [-1, 0, 0], "extent": [4, 3],
                     "reflectance": 0.5, "texture": {"kind": "image", "path": path, "size_m": 4.0, "contrast": 1.0}})
     cam = StereoCamera(scene, SMALL)

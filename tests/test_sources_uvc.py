@@ -13,9 +13,10 @@ from companion.config import CameraConfig
 from companion.errors import SourceError, SourceUnavailable
 from companion.sources.uvc import Rectifier, UvcSource, read_zed_calibration, split_side_by_side
 from companion.stereo import MatcherParams, StereoMatcher
+from tests.conftest import SHARED_DATA
 
 CONF = Path(__file__).parent / "data" / "SN000000.conf"
-PAIRS = Path("/work/shared/data/zed_stereo_pairs")
+PAIRS = SHARED_DATA / "zed_stereo_pairs"
 SCENES = ("Campus_CCW_Clear_Day_002", "Campus_CW_Snow_Dusk_024", "City_Rain_Day_013")
 
 

@@ -14,8 +14,9 @@ from companion.enhance.models import ARCHITECTURES
 from companion.enhance.weights import read_manifest, sha256_file
 from companion.errors import DataError
 from companion.train import build_data, configure_parser, loss_fn, random_batch, train
+from tests.conftest import SHARED_DATA
 
-MB = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "middlebury2014"
+MB = SHARED_DATA / "middlebury2014"
 
 
 @pytest.fixture(scope="module")
