@@ -367,15 +367,17 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
     for _ in range(3):
         eager(*inputs)
         chosen(*inputs)
-    te, tf = [], []
+    te, tf, ce, cf = [], [], [], []
     for _ in range(repeats):                 # alternating: both see the same machine load
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         eager(*inputs)
-        t1 = time.perf_counter()
+        c1, t1 = time.process_time(), time.perf_counter()
         chosen(*inputs)
-        t2 = time.perf_counter()
+        c2, t2 = time.process_time(), time.perf_counter()
         te.append((t1 - t0) * 1e3)
         tf.append((t2 - t1) * 1e3)
+        ce.append((c1 - c0) * 1e3)           # CPU time of all threads: far less sensitive to load
+        cf.append((c2 - c1) * 1e3)
     se, sf = stats_ms(te), stats_ms(tf)
     # The whole enhance() call (inputs, model, confidence, threshold) both ways, for the record.
     from .config import EnhancerConfig
@@ -396,6 +398,7 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
         ef.append((t2 - t1) * 1e3)
     return {"weights": note, "backend": chosen.name, "selection": chosen.report, "selection_s": select_s,
             "eager": se, "fast": sf, "speedup": se["p50_ms"] / sf["p50_ms"],
+            "eager_cpu": stats_ms(ce), "fast_cpu": stats_ms(cf), "speedup_cpu_time": float(np.median(ce) / np.median(cf)),
             "max_error_cm": errs[chosen.name], "max_error_cm_by_backend": errs,
             "error_frames": len(frames), "enhance_eager": stats_ms(ee), "enhance_fast": stats_ms(ef),
             "enhance_speedup": float(np.median(ee) / np.median(ef))}
@@ -571,6 +574,9 @@ def table(res: dict) -> str:
                   f"  eager fp32 {_f(m['eager']['p50_ms'])} ms (p99 {_f(m['eager']['p99_ms'])}), "
                   f"{m['backend']} {_f(m['fast']['p50_ms'])} ms (p99 {_f(m['fast']['p99_ms'])}): x{_f(m['speedup'])}, "
                   f"max depth difference {_f(m['max_error_cm'], '{:.3f}')} cm over {m['error_frames']} frames",
+                  f"  CPU time per call (all threads): eager {_f(m['eager_cpu']['p50_ms'])} ms, {m['backend']} "
+                  f"{_f(m['fast_cpu']['p50_ms'])} ms: x{_f(m['speedup_cpu_time'])}; other backends' largest "
+                  f"difference: " + ", ".join(f"{k} {v:.3f} cm" for k, v in m["max_error_cm_by_backend"].items()),
                   f"  whole enhance(): eager {_f(m['enhance_eager']['p50_ms'])} ms, {m['backend']} "
                   f"{_f(m['enhance_fast']['p50_ms'])} ms: x{_f(m['enhance_speedup'])}", ""]
     g = res.get("geometry")
@@ -641,12 +647,17 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=30, help="timed repeats for model/geometry/uvc (default 30)")
     p.add_argument("--middlebury", default=str(DEFAULT_MIDDLEBURY), metavar="DIR",
                    help="Middlebury 2014 folder for the uvc matcher quality (TRAIN scenes only)")
+    p.add_argument("--threads", type=int, default=0, metavar="N",
+                   help="torch intra-op threads (default: torch's own choice, one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
 def run(args) -> int:
     import sys
     parts = tuple(p.strip() for p in args.parts.split(",") if p.strip())
+    if args.threads:
+        import torch
+        torch.set_num_threads(args.threads)
     if args.duration <= 0 or args.warmup < 0:
         raise ConfigError("--duration must be > 0 and --warmup >= 0")
 
