@@ -322,7 +322,7 @@ def write_plots(folder: Path, names: list[str], results: list[dict], examples) -
     import matplotlib.pyplot as plt
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    for scene_name, sample, gt, outs in examples[:12]:
+    for scene_name, sample, gt, outs in examples[:3]:
         n = len(outs)
         fig, axes = plt.subplots(2, n + 1, figsize=(3.2 * (n + 1), 5.2), squeeze=False)
         vmax = float(np.nanpercentile(gt, 99)) if np.isfinite(gt).any() else 10.0
@@ -336,13 +336,13 @@ def write_plots(folder: Path, names: list[str], results: list[dict], examples) -
             with np.errstate(invalid="ignore"):
                 rel = np.abs(d - gt) / gt
             im = axes[1, i].imshow(rel, cmap="magma", vmin=0, vmax=0.3)
-            axes[1, i].set_title("|error| / truth (white: none)")
+            axes[1, i].set_title("rel. error")
         for a in axes.ravel():
             a.set_xticks([])
             a.set_yticks([])
         fig.colorbar(im, ax=axes[1, :].tolist(), shrink=0.7, label="relative error")
         safe = scene_name.replace(":", "_").replace("/", "_")
-        fig.savefig(folder / f"heatmap_{safe}.png", dpi=80)
+        fig.savefig(folder / f"heatmap_{safe}.png", dpi=60)
         plt.close(fig)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     for r in results:
@@ -395,7 +395,7 @@ def markdown_table(title: str, results: list[dict]) -> list[str]:
              "| enhancer | " + " | ".join(f"AbsRel {b}" for b in BANDS) + " | " +
              " | ".join(f"cov. {b} %" for b in BANDS) + " | δ<1.25 all % | sector err cm | dangerous % | "
              "false obst. % | unknown % | screen err % | ms/frame |",
-             "| --- " * (4 + 2 * len(BANDS) + 7) + "|"]
+             "| --- " * (1 + 2 * len(BANDS) + 7) + "|"]
     for r in results:
         b = r["bands"]
         tot_w = sum((b[k]["pixels"] or 0) * (b[k]["coverage"] or 0) for k in BANDS)
@@ -430,7 +430,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, help="enhancer name, or several separated by commas (see docs/models.md); "
                                                       "'default' = the daemon's")
     p.add_argument("--all", action="store_true", help="every enhancer, on the same frames")
-    p.add_argument("--data", action="append", required=True, metavar="DIR",
+    p.add_argument("--data", action="append", default=[], metavar="DIR",
                    help="Middlebury 2014 folder, simulator .npz folder, or sim:yard,room (repeatable)")
     p.add_argument("--split", default="all",
                    help="Middlebury scenes to use: all, train, test (the fixed split of shared/data) or "
@@ -445,6 +445,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights-dir", default="", help="folder with manifest.json and weights (default models/)")
     p.add_argument("--json", default=None, metavar="OUT")
     p.add_argument("--plots", default=None, metavar="DIR")
+    p.add_argument("--from-json", default=None, metavar="FILE",
+                   help="rewrite --markdown from a JSON an earlier --all run wrote (no evaluation)")
     p.add_argument("--markdown", default=None, metavar="PATH",
                    help="write the results table (docs/results.md) for these runs")
 
@@ -458,13 +460,26 @@ def run(args: argparse.Namespace) -> int:
         names = [n for n in enhancer_names() if n != "default"]
     elif args.model:
         names = [n for n in args.model.split(",") if n]
-    else:
+    elif not args.from_json:
         raise ConfigError("give --model NAME or --all")
     if args.split not in ("all", "train", "test") and not args.split.startswith("scenes:"):
         raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
     if args.light < 0 or not math.isfinite(args.light):
         raise ConfigError(f"--light {args.light}: must be a finite number of lux >= 0")
     cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir)
+    if args.from_json:
+        try:
+            blob = json.loads(Path(args.from_json).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DataError(f"cannot read results '{args.from_json}': {exc}") from exc
+        if not isinstance(blob, dict) or "sections" not in blob:
+            raise DataError(f"'{args.from_json}' is not a results file written by --all with --json")
+        for k, v in blob.get("args", {}).items():
+            setattr(args, k, v)
+        Path(args.markdown or "docs/results.md").write_text(results_markdown(args, blob["sections"], blob["command"]))
+        return 0
+    if not args.data:
+        raise ConfigError("give at least one --data DIR (Middlebury scenes, simulator pairs or sim:NAME)")
     t0 = time.time()
     plots = Path(args.plots) if args.plots else None
     # Each --data value is its own section; the screen protocol runs once and is attached to each.
@@ -498,31 +513,72 @@ def run(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         if len(sections) == 1 and len(names) == 1:
             blob = sections[0][1][0]
-        elif len(sections) == 1:
-            blob = sections[0][1]
         else:
-            blob = {spec: results for spec, results in sections}
+            blob = {"command": _command(), "sections": sections, "args": _run_args(args)}
         Path(args.json).write_text(json.dumps(blob, indent=1) + "\n")
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.markdown).write_text(results_markdown(args, sections))
+        Path(args.markdown).write_text(results_markdown(args, sections, _command()))
     print(f"evaluated {len(names)} enhancer(s) in {time.time() - t0:.0f} s")
     return 0
 
 
-def results_markdown(args, sections) -> str:
-    """docs/results.md: how it was made, one table per data set, the screen protocol."""
-    from .config import EnhancerConfig
-    from .enhance import default_name
+def _run_args(args) -> dict:
+    return {k: getattr(args, k) for k in ("light", "seed", "frames", "split", "screen_frames", "sim_views",
+                                          "weights_dir")}
+
+
+def _command() -> str:
     import shlex
     import sys
-    cmd = "companion eval " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+    return "companion eval " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+
+
+def targets_markdown(sections, default: str) -> list[str]:
+    """The issue's targets, checked from the numbers (a line per data set)."""
+    out = ["## Targets (checked from the tables above)", ""]
+    for spec, results in sections:
+        by = {r["model"]: r for r in results}
+        if default not in by or "none" not in by:
+            continue
+        d, raw = by[default], by["none"]
+        fails = []
+        for band in BANDS:
+            a, b = d["bands"][band], raw["bands"][band]
+            if not b["pixels"]:
+                continue
+            if a["absrel"] is not None and b["absrel"] is not None and a["absrel"] >= b["absrel"]:
+                fails.append(f"AbsRel {band} m {a['absrel']:.3f} vs raw {b['absrel']:.3f}")
+            if (a["coverage"] or 0) <= (b["coverage"] or 0) and (b["coverage"] or 0) > 0:
+                fails.append(f"coverage {band} m {100 * (a['coverage'] or 0):.1f} % vs raw "
+                             f"{100 * b['coverage']:.1f} %")
+        dr, rr = d["sectors"]["dangerous_rate"], raw["sectors"]["dangerous_rate"]
+        if dr is not None and rr is not None and dr > rr:
+            fails.append(f"dangerous sectors {100 * dr:.1f} % vs raw {100 * rr:.1f} %")
+        for other in ("paper-depth", "fill-guided", "temporal", "photometric"):
+            if other in by:
+                worse = [band for band in BANDS if d["bands"][band]["pixels"]
+                         and (d["bands"][band]["absrel"] or 0) > (by[other]["bands"][band]["absrel"] or float("inf"))]
+                if worse:
+                    fails.append(f"AbsRel above `{other}` in {', '.join(worse)} m")
+        verdict = "all met" if not fails else "NOT met: " + "; ".join(fails)
+        out.append(f"- {spec}: default `{default}` — {verdict}")
+    return out + [""]
+
+
+def results_markdown(args, sections, cmd: str = "") -> str:
+    """docs/results.md: how it was made, one table per data set, the screen protocol, the targets."""
+    from .config import EnhancerConfig
+    from .enhance import default_name
+    default = default_name(EnhancerConfig(weights_dir=args.weights_dir))
     out = ["# Results: depth enhancers under simulated low light", "",
-           f"Generated by `{cmd}` (commit-independent: rerun it to refresh). Do not edit by hand." if cmd else "",
+           f"Generated by `{cmd}`; rerun it to refresh (or rewrite this file from docs/results.json with "
+           "`companion eval --from-json docs/results.json --markdown docs/results.md`). Do not edit by "
+           "hand." if cmd else "",
            "",
            f"- illumination: {args.light:g} lux (the simulator's sensor model, sitl/lowlight.py; one shared "
            f"auto exposure per pair), seed {args.seed}",
-           f"- `default` is `{default_name(EnhancerConfig(weights_dir=args.weights_dir))}` (chosen on training/validation data only, models/manifest.json)",
+           f"- `default` is `{default}` (chosen on training/validation data only, models/manifest.json)",
            f"- Middlebury: {args.frames} exposures per scene, fed as a static sequence; native resolution "
            "and each scene's own calibration; split "
            f"`{args.split}` (the test scenes are Motorcycle, MotorcycleE, Piano, PianoL, Vintage — never "
@@ -539,4 +595,8 @@ def results_markdown(args, sections) -> str:
     if sections and sections[0][1] and sections[0][1][0]["screen"]:
         out += ["### The study's screen protocol (% error of the 5x5 window mean, per distance)", ""]
         out += screen_table(sections[0][1])
+    out += targets_markdown(sections, default)
+    out += ["Timings (ms/frame) were taken inside this run on 2 CPU cores shared with other jobs, at each "
+            "data set's own image size (Middlebury up to 741x497): compare them with each other, not with "
+            "the daemon's budget (see docs/models.md for the 640x360 benchmark).", ""]
     return "\n".join(out) + "\n"
