@@ -435,7 +435,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="all",
                    help="Middlebury scenes to use: all, train, test (the fixed split of shared/data) or "
                         "scenes:NAME,NAME")
-    p.add_argument("--light", type=float, default=3.0, metavar="LUX", help="simulated illumination")
+    p.add_argument("--light", type=float, default=3.0, metavar="LUX",
+                   help="simulated illumination (Middlebury and sim:NAME; a .npz dataset has its own)")
     p.add_argument("--frames", type=int, default=3, help="exposures per Middlebury scene (a static sequence)")
     p.add_argument("--sim-views", type=int, default=4, help="views per simulated scene")
     p.add_argument("--screen-frames", type=int, default=150, help="frames per screen distance; 0 = skip")
@@ -502,7 +503,9 @@ def run(args: argparse.Namespace) -> int:
             if r["model"] == "default":
                 r["resolves_to"] = default_name(cfg)
     for spec, results in sections:
-        print(f"== {spec} ({args.light:g} lux)")
+        from .enhance.data import is_sim_dataset
+        light = "its own light levels" if is_sim_dataset(spec) else f"{args.light:g} lux"
+        print(f"== {spec} ({light})")
         for r in results:
             bands = ", ".join(f"{k}: AbsRel {_fmt(v['absrel'])} cov {_fmt(v['coverage'], pct=True)}%"
                               for k, v in r["bands"].items() if v["pixels"])
