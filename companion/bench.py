@@ -250,7 +250,10 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
 
     meters = {"HEARTBEAT": _GapMeter(), "DISTANCE_SENSOR": _GapMeter(), "OBSTACLE_DISTANCE": _GapMeter()}
     rss: list[tuple[float, float]] = []
-    with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", record_max=3000) as fake:
+    # The fake keeps a bounded record of decoded messages (~1 KiB each) in this process: kept small so that
+    # it is full within the warm-up and does not read as daemon memory growth. Read every 0.5 s, it covers
+    # ~4 s at the ~130 messages/s it receives here.
+    with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", record_max=500) as fake:
         runner = threading.Thread(target=daemon.run, args=(total_s,), name="bench-daemon", daemon=True)
         t0 = clock()
         runner.start()
@@ -545,10 +548,10 @@ def table(res: dict) -> str:
              f"{env['torch_threads']}, bf16 hardware {env['bf16_hardware']})  commit {env['git_commit']}"
              f"{' (dirty)' if env['git_dirty'] else ''}  load {env['load_1min_start']} -> {env.get('load_1min_end')}",
              ""]
-    load = max(env["load_1min_start"], env.get("load_1min_end") or 0.0)
-    if env["cores"] and load > env["cores"]:
-        lines += [f"WARNING: load average {load:.1f} above the {env['cores']} cores: other processes shared the "
-                  f"CPU, so these times are not representative (docs/performance.md)", ""]
+    load = env["load_1min_start"]      # before the bench itself loads the CPU
+    if env["cores"] and load > env["cores"] / 2:
+        lines += [f"WARNING: load average {load:.1f} on {env['cores']} cores before the bench started: other "
+                  f"processes shared the CPU, so these times are not representative (docs/performance.md)", ""]
     full = res.get("full")
     if full:
         lines += [f"full path (real daemon, UDP to fake autopilot, enhancer '{full['enhancer']}'"
