@@ -40,8 +40,7 @@ def test_inputs_are_the_enhancers_inputs():
 
 
 def test_export_round_trip(tmp_path):
-    """Needs the `onnx` package (not a project dependency): export paper-depth and check its depth."""
-    pytest.importorskip("onnx", reason="torch's ONNX exporter needs the 'onnx' package, not installed here")
+    """Export paper-depth (the `onnx` package comes with the dev/export extras) and check its depth."""
     out = tmp_path / "pd.onnx"
     report_path = tmp_path / "r.json"
     rc = cli.main(["export", "--model", "paper-depth", "--onnx", str(out), "--json", str(report_path)])
@@ -53,7 +52,6 @@ def test_export_round_trip(tmp_path):
 
 def test_reference_evaluator_check(tmp_path, monkeypatch):
     """Without onnxruntime the check runs onnx's own reference evaluator on a 1/4-size export."""
-    pytest.importorskip("onnx", reason="torch's ONNX exporter needs the 'onnx' package, not installed here")
     real_have = export.have
     monkeypatch.setattr(export, "have", lambda m: False if m == "onnxruntime" else real_have(m))
     arch, model, _ = export.load_model("paper-depth")
