@@ -74,6 +74,10 @@ class CameraConfig:
                              choices=("simple", "room", "corridor", "yard", "screen"))
     sim_light_lux: float = setting(3.0, "camera.source = sim with a full world: illumination in lux",
                                    lo=0.0, hi=100000.0)
+    sim_pose: str = setting("patrol", "camera.source = sim with a full world: where the vehicle is -- "
+                                      "'patrol' (a scripted back-and-forth) or 'telemetry' (the autopilot's "
+                                      "LOCAL_POSITION_NED + ATTITUDE: the fake autopilot's flight or a real SITL)",
+                            choices=("patrol", "telemetry"))
     mount_yaw_deg: float = setting(0.0, "camera yaw on the body, positive to the right", lo=-180.0, hi=180.0)
     mount_pitch_deg: float = setting(0.0, "camera pitch on the body, positive up", lo=-90.0, hi=90.0)
     mount_roll_deg: float = setting(0.0, "camera roll on the body, positive right side down",

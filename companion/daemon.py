@@ -363,6 +363,7 @@ def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: st
         world = world or sources.make_world(cfg)      # one world for the simulated camera and laser
         depth = sources.open_depth_source(cfg, clock, world=world)
         rng = sources.open_range_source(cfg, clock, link=link, world=world)
+        sources.follow_autopilot(world, link)
     except Exception as exc:
         if recorder is not None:
             recorder.event("start_failed", clock(), error=str(exc))

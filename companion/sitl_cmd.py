@@ -6,6 +6,11 @@ pymavlink encoding; the fake judges every message against what ArduPilot or
 PX4 would do with it. With ``--mavlink URL`` the companion talks to any
 endpoint instead (an ArduPilot/PX4 SITL, MAVProxy, a Pixhawk).
 
+By default the fake autopilot flies straight at the yard's wall in real time
+and the companion watches the rendered low-light world from wherever the
+autopilot says the vehicle is; the summary ends with the flight's outcome.
+``--world simple`` runs the analytic scene at the camera's full rate instead.
+
 With ``--scenario NAME`` a closed-loop scenario runs in simulated time
 (sitl.scenarios) and prints its outcome.
 """
@@ -37,9 +42,12 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="NAME", help="closed-loop scenario: approach-wall, corridor, screen, "
                    "dropout")
     p.add_argument("--world", choices=("simple", "room", "corridor", "yard", "screen"),
-                   help="simulated scene for the real-time run (camera.sim_scene; default simple: an analytic "
-                        "moving scene at camera rate; the others render and stereo-match a low-light ZED, "
-                        "a few frames per second on a laptop CPU)")
+                   help="simulated world for the real-time run. yard (the default with the built-in fake), "
+                        "corridor, room, screen: a rendered scene seen by a low-light ZED (ray-cast, sensor "
+                        "noise, SGBM; about 4 frames/s on a laptop CPU) from wherever the autopilot's "
+                        "LOCAL_POSITION_NED puts the vehicle; the fake flies straight at a wall and its "
+                        "avoidance must stop it. simple (the default with --mavlink): an analytic moving "
+                        "scene at the camera's full rate")
     p.add_argument("--light", type=float, metavar="LUX", help="scene illumination (camera.sim_light_lux) "
                    "for --world or --scenario")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
@@ -62,15 +70,24 @@ def run(args) -> int:
         raise ConfigError(f"--duration {duration_s}: must be positive")
     fake = None
     base = {"camera.source": "sim", "rangefinder.source": "sim"}
-    if args.world:
-        base["camera.sim_scene"] = args.world
-        base["camera.fps"] = 15
+    # Default: fly the yard toward its wall with the built-in fake; against an external endpoint
+    # (a Pixhawk on the bench has no position to fly by) the analytic scene.
+    chosen = args.world or ("simple" if args.mavlink else "yard")
+    world = None if chosen == "simple" else chosen
+    if world:
+        # A rendered world is flown in real time: the vehicle is wherever the autopilot's
+        # LOCAL_POSITION_NED and ATTITUDE put it (the fake's flight, or a real SITL's with --mavlink).
+        # Rendering and matching take 0.1-0.25 s a frame on a laptop CPU: 4 frames/s, and a
+        # staleness budget that a 4 Hz camera keeps (still inside the autopilots' 500 ms).
+        base.update({"camera.sim_scene": world, "camera.sim_pose": "telemetry", "camera.fps": 4,
+                     "obstacle.stale_after_s": 0.45})
     if args.light is not None:
         base["camera.sim_light_lux"] = args.light
     if not args.mavlink:
         from sitl.fake_autopilot import FakeAutopilot
         port = _free_udp_port()
-        fake = FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour=args.autopilot)
+        fake = FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour=args.autopilot,
+                             **(_world_flight(world, args) if world else {}))
         fake.start()
         base["link.url"] = f"udpout:127.0.0.1:{port}"
     cfg = config_from_args(args, base)
@@ -95,7 +112,33 @@ def run(args) -> int:
     _write_json(args.json, summary)
     violations = summary.get("autopilot", {}).get("violations", [])
     del judged
-    return 1 if args.check and violations else 0
+    flight = summary.get("autopilot", {}).get("flight") or {}
+    return 1 if args.check and (violations or flight.get("collided")) else 0
+
+
+# Real-time flights in the rendered worlds with the built-in fake autopilot: (start NED, forward
+# speed m/s, avoidance margin m). Each flies straight ahead at a wall (the closed-loop scenarios'
+# starting points), and the fake's avoidance must stop it at the margin.
+WORLD_FLIGHTS = {
+    "yard": ((0.0, 0.0, -1.5), 1.0, 2.0),        # brick wall 12 m ahead (approach-wall)
+    "corridor": ((0.0, 0.0, -1.2), 1.0, 0.5),    # end wall 25 m ahead (corridor)
+    "room": ((0.0, 0.0, -1.0), 0.5, 1.0),        # far wall 7 m ahead
+    "screen": ((1.0, 0.0, -1.0), 0.0, 0.5),      # hovering 1 m before the study's screen
+}
+
+
+def _world_flight(world: str, args) -> dict:
+    """FakeAutopilot arguments for flying ``world``: mission, start, avoidance margin, clearance."""
+    from sitl.fake_autopilot import Leg
+    from sitl.scenarios import clearance_m, obstacle_indices
+    from sitl.scene import get_scene
+    start_ned, speed_mps, margin_m = WORLD_FLIGHTS[world]
+    duration_s = 20.0 if args.duration is None else args.duration
+    scene = get_scene(world)
+    indices = obstacle_indices(scene)
+    param = {"ardupilot": "AVOID_MARGIN", "px4": "CP_DIST"}[args.autopilot]
+    return {"mission": [Leg(duration_s + 5.0, speed_mps, 0.0, 0.0)], "start_ned": start_ned,
+            "params": {param: margin_m}, "clearance": lambda pos: clearance_m(scene, pos, indices)}
 
 
 def _print_summary(summary: dict) -> None:
@@ -112,6 +155,12 @@ def _print_summary(summary: dict) -> None:
             print(f"  {k:24s} {v}")
         v = a.get("violations", [])
         print(f"  {'violations':24s} {len(v)}" + "".join(f"\n    - {x}" for x in v[:20]))
+    f = (a or {}).get("flight")
+    if f:
+        clear = f["min_clearance_m"]
+        print(f"flight: {'COLLIDED' if f['collided'] else 'no collision'}, "
+              f"{'stopped' if f['stopped'] else 'moving'} at ({f['pos_ned'][0]:.1f}, {f['pos_ned'][1]:.1f}) m, "
+              f"min clearance {'-' if clear is None else f'{clear:.2f}'} m")
     if "run_dir" in summary:
         print(f"run recorded in {summary['run_dir']}")
 

@@ -30,6 +30,8 @@ from .lidar import LidarFaults, LidarLite, to_range_sample
 from .scene import Scene, get_scene
 from .vehicle import TelemetryPose, VehicleState
 
+TELEMETRY_MAX_AGE_S = 0.5
+
 # Where each built-in scene's patrol runs: (x0, x1, y, height) in NED metres.
 PATROLS = {"room": (0.0, 3.0, 0.0, 1.0), "corridor": (0.0, 15.0, 0.0, 1.2), "yard": (0.0, 8.0, 0.0, 1.5),
            "screen": (1.0, 7.0, 0.0, 1.0)}
@@ -65,24 +67,35 @@ class SimWorld:
         self.pose = pose
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
+        self._laser_lock = threading.Lock()
         self.camera_down: list[tuple[float, float]] = []   # scripted camera outages (t0, t1)
 
-    def state_at(self, t_s: float) -> VehicleState:
-        if self.pose is not None:
-            s = self.pose.state
-            if s is not None:
-                return s
-        return self.motion(t_s)
+    def state_at(self, t_s: float) -> VehicleState | None:
+        """Where the vehicle is at ``t_s``; None while telemetry is missing or older than
+        TELEMETRY_MAX_AGE_S (then nothing is rendered or measured rather than a made-up pose)."""
+        if self.pose is None:
+            return self.motion(t_s)
+        s = self.pose.state
+        if s is None or t_s - s.t_s > TELEMETRY_MAX_AGE_S:
+            return None
+        return s
 
     def capture(self, t_s: float, seq: int) -> DepthFrame | None:
         if any(a <= t_s < b for a, b in self.camera_down):
             return None
+        state = self.state_at(t_s)
+        if state is None:
+            return None
         with self._lock:                                    # one rng, deterministic order per caller
-            return self.camera.capture(self.state_at(t_s), t_s, self.lux, self._rng, seq)
+            return self.camera.capture(state, t_s, self.lux, self._rng, seq)
 
     def laser(self, t_s: float):
-        with self._lock:
-            return self.lidar.measure(self.state_at(t_s), t_s)
+        state = self.state_at(t_s)
+        if state is None:
+            return None
+        # The laser has its own rng and lock: a 0.1-0.3 s render must not hold back its 50 Hz.
+        with self._laser_lock:
+            return self.lidar.measure(state, t_s)
 
 
 class _Paced:
@@ -155,6 +168,8 @@ class SimRangeSource:
         if t is None:
             return None
         reading = self.world.laser(t)
+        if reading is None:                 # no pose to measure from: as if the sensor NACKed
+            return None
         return to_range_sample(reading, self.min_cm, self.max_cm, self.world.lidar.orientation,
                                self.sensor_id)
 

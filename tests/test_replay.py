@@ -241,7 +241,7 @@ def test_a_companion_sitl_run_replays_identically(tmp_path):
     import subprocess
     import sys
     runs = tmp_path / "runs"
-    subprocess.run([sys.executable, "-m", "companion", "sitl", "--duration", "1.5", "--quiet", "--enhancer",
+    subprocess.run([sys.executable, "-m", "companion", "sitl", "--duration", "1.5", "--world", "simple", "--quiet", "--enhancer",
                     "temporal", "--set", f'log.dir="{runs}"'], check=True, timeout=120, capture_output=True)
     (run,) = runs.iterdir()
     info = json.loads((run / "run.json").read_text())

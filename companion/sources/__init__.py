@@ -45,15 +45,30 @@ def make_world(cfg: Config):
     if "sim" not in (cfg.camera.source, cfg.rangefinder.source):
         return None
     if cfg.camera.sim_scene == "simple":
+        if cfg.camera.sim_pose == "telemetry":
+            raise ConfigError("config key 'camera.sim_pose' = 'telemetry': needs a rendered world "
+                              "(camera.sim_scene = room, corridor, yard or screen), not 'simple'")
         from sitl.simple_world import SimpleWorld
         return SimpleWorld()
     from sitl.sources import SimWorld
+    from sitl.vehicle import TelemetryPose
     r = cfg.rangefinder
     from ..frame import Mount
     return SimWorld(cfg.camera.sim_scene, lux=cfg.camera.sim_light_lux, resolution=cfg.camera.resolution,
                     camera_mount=camera_mount(cfg), lidar_mount=Mount(x_m=r.mount_x_m, y_m=r.mount_y_m,
                                                                      z_m=r.mount_z_m),
-                    lidar_orientation=r.orientation)
+                    lidar_orientation=r.orientation,
+                    pose=TelemetryPose() if cfg.camera.sim_pose == "telemetry" else None)
+
+
+def follow_autopilot(world, link, rate_hz: float = 30.0) -> None:
+    """Let a simulated world's vehicle be wherever the autopilot says it is (camera.sim_pose = telemetry)."""
+    pose = getattr(world, "pose", None)
+    if pose is None:
+        return
+    link.on_message("LOCAL_POSITION_NED", pose.handle)
+    link.on_message("ATTITUDE", pose.handle)
+    link.request_interval("LOCAL_POSITION_NED", rate_hz)
 
 
 def open_depth_source(cfg: Config, clock=time.monotonic, world=None) -> DepthSource:

@@ -1,0 +1,96 @@
+"""`companion sitl` in a rendered world: the vehicle is where the autopilot's telemetry says, the fake
+flies at the wall in real time over UDP and its avoidance, fed by our OBSTACLE_DISTANCE from
+low-light stereo, must stop it at the margin."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import pytest
+
+from companion.config import load_config
+from companion.errors import ConfigError
+from companion import sources
+from sitl.sources import TELEMETRY_MAX_AGE_S, SimRangeSource, SimWorld
+from sitl.vehicle import TelemetryPose
+
+
+def _msg(kind: str, **fields):
+    return SimpleNamespace(get_type=lambda: kind, **fields)
+
+
+def test_no_telemetry_no_frame_and_no_laser():
+    """Until the autopilot says where the vehicle is, and once it stops saying, nothing is made up."""
+    world = SimWorld("room", lux=300.0, pose=TelemetryPose())
+    assert world.capture(1.0, 0) is None and world.laser(1.0) is None
+    world.pose.handle(_msg("LOCAL_POSITION_NED", x=1.0, y=0.0, z=-1.0, vx=0.0, vy=0.0, vz=0.0), 1.0)
+    assert world.capture(1.0, 0) is None                   # position without attitude: still unknown
+    world.pose.handle(_msg("ATTITUDE", roll=0.0, pitch=0.0, yaw=0.0), 1.0)
+    frame = world.capture(1.1, 0)
+    assert frame is not None and frame.depth_m.shape == (360, 640)
+    reading = world.laser(1.1)
+    assert reading is not None and 90 <= reading.distance_cm <= 110       # 1 m above the floor
+    assert world.capture(1.0 + TELEMETRY_MAX_AGE_S + 0.01, 1) is None    # telemetry went quiet
+    rng = SimRangeSource(world, clock=lambda: 1.0 + TELEMETRY_MAX_AGE_S + 0.01)
+    rng.open()
+    assert rng.read(0.1) is None
+
+
+def test_the_laser_is_not_held_back_by_a_render():
+    """The laser measures while the camera renders (it used to share the camera's lock)."""
+    world = SimWorld("room", lux=3.0)
+    with world._lock:                                       # as if a capture were in progress
+        assert world.laser(0.5) is not None
+
+
+def test_telemetry_pose_needs_a_rendered_world():
+    cfg = load_config(None, {"camera.source": "sim", "camera.sim_pose": "telemetry"})
+    with pytest.raises(ConfigError, match="camera.sim_pose"):
+        sources.make_world(cfg)
+
+
+def test_the_link_feeds_the_world_and_asks_for_position():
+    cfg = load_config(None, {"camera.source": "sim", "camera.sim_scene": "room",
+                             "camera.sim_pose": "telemetry"})
+    world = sources.make_world(cfg)
+
+    class Link:
+        def __init__(self):
+            self.subscribed, self.requested = {}, {}
+
+        def on_message(self, name, cb):
+            self.subscribed[name] = cb
+
+        def request_interval(self, name, hz):
+            self.requested[name] = hz
+
+    link = Link()
+    sources.follow_autopilot(world, link)
+    assert set(link.subscribed) == {"LOCAL_POSITION_NED", "ATTITUDE"} and link.requested["LOCAL_POSITION_NED"] > 0
+    link.subscribed["LOCAL_POSITION_NED"](_msg("LOCAL_POSITION_NED", x=2.0, y=0.5, z=-1.2, vx=0.3, vy=0.0,
+                                               vz=0.0), 5.0)
+    link.subscribed["ATTITUDE"](_msg("ATTITUDE", roll=0.0, pitch=-0.05, yaw=0.1), 5.0)
+    s = world.state_at(5.1)
+    assert s.pos_ned == (2.0, 0.5, -1.2) and s.pitch_rad == -0.05 and s.yaw_rad == 0.1
+
+
+def test_sitl_flies_the_yard_and_stops_at_the_wall(tmp_path):
+    """The default `companion sitl`: real daemon, real UDP, rendered low-light stereo at 3 lux, the
+    fake ArduPilot flying at 1 m/s toward the brick wall 12 m ahead with AVOID_MARGIN 2 m."""
+    out = tmp_path / "sitl.json"
+    proc = subprocess.run([sys.executable, "-m", "companion", "sitl", "--duration", "15", "--quiet", "--check",
+                           "--no-log", "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads(out.read_text())
+    flight = summary["autopilot"]["flight"]
+    print(flight, summary["autopilot"]["messages"])
+    assert not flight["collided"] and flight["stopped"]
+    assert flight["pos_ned"][0] > 8.0                   # it did fly most of the way
+    assert 1.2 < flight["min_clearance_m"] < 2.3         # and stopped near the 2 m margin
+    assert summary["autopilot"]["violations"] == []
+    assert summary["companion"]["frames"] > 20
+    assert summary["companion"]["errors"] == {}
+    assert "flight: no collision, stopped" in proc.stdout
