@@ -165,15 +165,48 @@ def _print_summary(summary: dict) -> None:
         print(f"run recorded in {summary['run_dir']}")
 
 
+class _SimClock:
+    """The scenario's simulated time as a clock for the recorder (advanced by its progress calls)."""
+
+    def __init__(self) -> None:
+        from sitl.scenarios import T0_S
+        self.t0_s = self.t_s = T0_S
+
+    def __call__(self) -> float:
+        return self.t_s
+
+    def progress(self, elapsed_s: float, _info: dict) -> None:
+        self.t_s = self.t0_s + elapsed_s
+
+
 def _run_scenario(args) -> int:
     from sitl.scenarios import run_scenario
     cfg = config_from_args(args, {"camera.source": "sim", "rangefinder.source": "sim"})
-    outcome = run_scenario(args.scenario, light_lux=args.light, enhancer=cfg.enhancer.name,
-                           autopilot=args.autopilot, seed=args.seed, duration_s=args.duration, cfg=cfg)
+    # Recorded on the simulated clock (the scenario sets it): inspect and replay work on it as on any run.
+    sim_clock = _SimClock()
+    recorder = open_recorder(cfg, sys.argv, "sitl", clock=sim_clock)
+    outcome = None
+    try:
+        outcome = run_scenario(args.scenario, light_lux=args.light, enhancer=cfg.enhancer.name,
+                               autopilot=args.autopilot, seed=args.seed, duration_s=args.duration, cfg=cfg,
+                               recorder=recorder, progress=sim_clock.progress)
+    except Exception as exc:
+        if recorder is not None:
+            recorder.event("error", sim_clock(), stage="scenario", error=f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        if recorder is not None:
+            if outcome is not None:
+                recorder.event("scenario_outcome", sim_clock(), **outcome)
+            recorder.close()
+    if recorder is not None:
+        outcome["run_dir"] = str(recorder.path)
     line = (f"scenario {outcome['scenario']}: {'COLLIDED' if outcome['collided'] else 'no collision'}, "
             f"min clearance {outcome['min_clearance_m']:.2f} m, light {outcome['light_lux']} lux, "
             f"enhancer {outcome['enhancer']}, {len(outcome['violations'])} contract violations")
     print(line)
+    if "run_dir" in outcome:
+        print(f"run recorded in {outcome['run_dir']}")
     _write_json(args.json, outcome)
     if args.check and (outcome["collided"] or outcome["violations"]):
         return 1

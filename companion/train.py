@@ -126,8 +126,15 @@ def loss_fn(arch: str, model, depth, left, right, gt):
     out = model(*inputs)
     n = valid_gt.sum().clamp_min(1)
     if arch in ("paper-depth", "paper-stereo"):
+        # MSE where the output will be used: truth present and the input within the model's 9x9
+        # receptive field measured enough for to_depth to keep the pixel. A 3x3-conv network cannot
+        # fill a hole wider than its view; scored on every truth pixel (95 % holes at 3 lux) it
+        # learns to predict the scene's mean depth everywhere (validation AbsRel 2.9).
+        from .enhance.models import to_depth
+        _depth, conf = to_depth(arch, out, inputs)
+        used = valid_gt & (conf >= 0.5)
         target = paper_normalise(torch.where(valid_gt, gt, torch.full_like(gt, float("nan"))))
-        return (((out - target) ** 2) * valid_gt).sum() / n
+        return (((out - target) ** 2) * used).sum() / used.sum().clamp_min(1)
     q, logit, _keep, _ctx = out
     q_gt = torch.where(valid_gt, INV_REF_M / gt.clamp_min(1e-3), torch.ones_like(gt))
     log_err = (torch.log(q.clamp_min(1e-4)) - torch.log(q_gt)).abs()

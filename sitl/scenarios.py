@@ -116,8 +116,10 @@ def _ordered(items):
 class _Link:
     """Companion -> autopilot through real MAVLink 2 bytes, with a delivery delay."""
 
-    def __init__(self, model, sysid: int, compid: int) -> None:
+    def __init__(self, model, sysid: int, compid: int, recorder=None) -> None:
         from companion.link import new_mav
+        self.recorder = recorder
+        self.wall0_s = time.time() - T0_S          # the .tlog's UNIX time line: start of run + sim time
         self.tx = new_mav(sysid, compid)
         self.rx = new_mav(255, 190)
         self.model = model
@@ -130,8 +132,13 @@ class _Link:
         if name == "OBSTACLE_DISTANCE" and all(int(d) == 65535 for d in kwargs["distances"]):
             self.sent["OBSTACLE_DISTANCE_all_unknown"] += 1      # the staleness announcement
         msg = getattr(self.tx, f"{name.lower()}_encode")(**kwargs)
-        self.queue.append((deliver_s, msg.pack(self.tx)))
+        raw = msg.pack(self.tx)
+        self.queue.append((deliver_s, raw))
         self.sent[name] += 1
+        if self.recorder is not None:
+            self.recorder.tap("out", raw, self.wall0_s + deliver_s)
+            if name != "HEARTBEAT":
+                self.recorder.output(name, deliver_s, kwargs)
 
     def heartbeat(self, now_s: float, system_status: int) -> None:
         """The companion's 1 Hz HEARTBEAT (type 18 onboard controller, autopilot 8 invalid)."""
@@ -152,13 +159,15 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
                  cfg: Config | None = None, resolution: str = "640x360", fps: float = 15.0,
                  start_distance_m: float | None = None, params: dict | None = None,
                  latency_s: float = 0.06, vehicle_radius_m: float = 0.3, screen_frames: int = 10,
-                 progress: Callable[[float, dict], None] | None = None) -> dict:
+                 progress: Callable[[float, dict], None] | None = None, recorder=None) -> dict:
     """Fly one scenario in simulated time and return its outcome.
 
     ``light_lux``/``duration_s`` None = the scenario's defaults; ``enhancer`` a name accepted by
     ``companion.enhance.make_enhancer`` or 'none'; ``autopilot`` 'ardupilot' | 'px4';
     ``start_distance_m`` puts the vehicle this far from the obstacle ahead (approach-wall, dropout,
-    corridor); ``params`` overrides autopilot parameters; ``latency_s`` = capture-to-autopilot delay.
+    corridor); ``params`` overrides autopilot parameters; ``latency_s`` = capture-to-autopilot delay;
+    ``recorder`` (a companion.recorder.RunRecorder on the simulated clock) records the pipeline's
+    inputs and outputs and a .tlog of every byte sent, so the run can be inspected and replayed.
     Returns at least scenario, light_lux, enhancer, min_clearance_m, collided, violations (plus
     stopped, final_clearance_m, passed, and per-scenario details).
     """
@@ -193,7 +202,7 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
     lidar = LidarLite(scene, Mount(x_m=r.mount_x_m, y_m=r.mount_y_m, z_m=r.mount_z_m), r.orientation,
                       LidarFaults(outages=laser_out), seed + 7919, r.model)
     rng = np.random.default_rng(seed)
-    link = _Link(model, 1, cfg.link.compid)
+    link = _Link(model, 1, cfg.link.compid, recorder)
     if name == "screen":
         return _screen(sc, scene, cam, pipeline, link, rng, lux, enhancer, autopilot, seed, screen_frames,
                        vehicle_radius_m)
@@ -223,6 +232,8 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
         sample = to_range_sample(lidar.measure(state, t), r.min_cm, r.max_cm, r.orientation, r.sensor_id)
         if sample is not None:
             latest_range = sample
+            if recorder is not None:
+                recorder.input_range(sample, t, int(round(t * 1000)))
             ds = pipeline.on_range(sample, t, int(round(t * 1000)))
             if ds is not None:
                 link.send("DISTANCE_SENSOR", ds, t + 0.005)
@@ -234,9 +245,13 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
                 frames += 1
                 valid_frac.append(float(np.isfinite(frame.depth_m).mean()))
                 att = Attitude(t, state.roll_rad, state.pitch_rad, state.yaw_rad)
+                if recorder is not None:
+                    recorder.input_frame(frame, att, latest_range, t + latency_s * 0.5, autopilot)
                 res = pipeline.on_frame(frame, att, latest_range, t + latency_s * 0.5)
                 if res.obstacle is not None:
                     link.send("OBSTACLE_DISTANCE", res.obstacle, t + latency_s)
+        if recorder is not None:
+            recorder.input_tick(t)
         tick = pipeline.on_tick(t)
         if tick is not None:
             link.send("OBSTACLE_DISTANCE", tick, t + 0.005)
@@ -326,6 +341,8 @@ def _screen(sc: Scenario, scene: Scene, cam: StereoCamera, pipeline, link, rng, 
                 if np.isfinite(e).any():
                     enh_means.append(float(e[np.isfinite(e)].mean()))
             link.heartbeat(t, pipeline.system_status(t))
+            if link.recorder is not None:
+                link.recorder.input_frame(frame, Attitude(t, 0.0, 0.0, 0.0), None, t + 0.03, autopilot)
             res = pipeline.on_frame(frame, Attitude(t, 0.0, 0.0, 0.0), None, t + 0.03)
             if res.obstacle is not None:
                 link.send("OBSTACLE_DISTANCE", res.obstacle, t + 0.06)

@@ -62,3 +62,29 @@ def test_scenario_is_deterministic_for_a_seed():
     for d in (a, b):
         d.pop("wall_time_s")
     assert a == b
+
+
+def test_a_recorded_scenario_inspects_and_replays_identically(tmp_path):
+    """`companion sitl --scenario` writes a run folder on the simulated clock like any other run."""
+    import json
+    from companion import cli
+    from companion.logview import load, summarize
+    from companion.replay import check, replay_run
+    runs = tmp_path / "runs"
+    rc = cli.main(["sitl", "--scenario", "dropout", "--duration", "2.5", "--light", "30",
+                   "--set", f'log.dir="{runs}"', "--set", 'camera.resolution="640x360"'])
+    assert rc == 0
+    (run,) = runs.iterdir()
+    events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+    outcome = next(e for e in events if e["kind"] == "scenario_outcome")
+    assert outcome["scenario"] == "dropout" and outcome["collided"] is False
+    s = summarize(*load(run))
+    counts = {m["type"]: m["count"] for m in s["messages"]}
+    assert counts["OBSTACLE_DISTANCE"] > 20 and counts["DISTANCE_SENSOR"] > 100 and counts["HEARTBEAT"] >= 2
+    od = next(m for m in s["messages"] if m["type"] == "OBSTACLE_DISTANCE")
+    # 15 Hz with the camera out for 0.8 s, on the simulated clock (the wall clock runs 3-5x slower)
+    assert abs(od["rate_hz"] - outcome["frames"] / 2.5) < 2.0 and outcome["frames"] < 30
+    result = replay_run(run)
+    assert result.frames_replayed == outcome["frames"] and result.holes == []
+    _against, reports = check(result, set(), {})
+    assert all(r.ok for r in reports), [(r.kind, r.missing, r.extra, r.differences[:3]) for r in reports]
