@@ -52,6 +52,7 @@ roll applied in that order; vehicle attitude aerospace roll/pitch (yaw is irrele
 from __future__ import annotations
 
 import math
+import warnings
 from collections import deque
 from dataclasses import dataclass
 
@@ -79,6 +80,7 @@ MAX_GROUND_TILT_DEG = 12.0  # a fitted ground tilted more than this from level i
 MIN_TILT_UPDATE_DEG = 0.75  # smaller turns of the ground normal are not applied: a 5 cm depth offset
                             # mimics a 0.4-0.55 degree tilt (measured), slopes of 1 degree are exact
 MIN_TILT_INLIERS_FRAC = 0.2 # ... and only with at least this fraction of FIT_SAMPLES as ground inliers
+FLATNESS_SPAN_PX = 12       # ground-vs-wall test: log-depth change over +-this many image rows
 REFINE_TILT_DEG = 0.1       # once on a slope, the normal is refined while it still turns by this
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
@@ -114,6 +116,30 @@ def laser_hit_camera(range_m: float, laser_pos_b: np.ndarray, mount: Mount) -> n
     """Where a downward beam of ``range_m`` ends, in the camera frame (metres)."""
     hit_b = laser_pos_b + range_m * np.array([0.0, 0.0, 1.0])
     return body_from_camera(mount).T @ (hit_b - np.array([mount.x_m, mount.y_m, mount.z_m]))
+
+
+def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarray:
+    """Pixels (of a 2-D strided grid) whose measured depth changes down the image far less than the
+    ground's would: walls and the fronts of obstacles standing on the ground. Ground depth falls
+    quickly row by row; a vertical surface's hardly does. The test compares d(ln Z)/d(row), which a
+    scale error leaves unchanged, so it works before the scale is known. Without it the base of a wall
+    inside the ground window pulled the scale toward the wall's (12 % off at 6 m from a wall, 3 lux)."""
+    flat = np.zeros(zm.shape, dtype=bool)
+    if zm.shape[0] <= 2 * k:
+        return flat
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lm = np.log(np.where(np.isfinite(zm) & (zm > 0), zm, np.nan))
+        lp = np.log(np.where(np.isfinite(zp) & (zp > 0), zp, np.nan))
+    g_m = lm[2 * k:] - lm[:-2 * k]
+    g_p = lp[2 * k:] - lp[:-2 * k]
+    # A 3-column median steadies the noisy low-light measurement.
+    padded = np.pad(g_m, ((0, 0), (1, 1)), mode="edge")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN windows stay NaN
+        g_m = np.nanmedian(np.stack([padded[:, :-2], padded[:, 1:-1], padded[:, 2:]]), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        flat[k:-k] = np.isfinite(g_m) & np.isfinite(g_p) & (np.abs(g_p) > 0.02) & (g_m / g_p < 0.5)
+    return flat
 
 
 def _tukey_cost(zm: np.ndarray, zp: np.ndarray, raw: "_Raw", c: float) -> float:
@@ -319,10 +345,13 @@ class ScaleFusion:
         """
         h, w = depth.shape
         stride = max(1, int(math.sqrt(h * w / FIT_SAMPLES)))
-        zm = depth[::stride, ::stride].ravel().astype(np.float64)
+        zm2 = depth[::stride, ::stride].astype(np.float64)
         gx, gy = np.meshgrid(xn[0, ::stride].astype(np.float64), yn[::stride, 0].astype(np.float64))
         xs, ys = gx.ravel(), gy.ravel()
         level = (n_cam, d_m)
+        flat = _too_flat_for_ground(zm2, predicted_ground_depth(n_cam, d_m, gx, gy),
+                                    k=max(1, round(FLATNESS_SPAN_PX / stride)))
+        zm = np.where(flat, np.nan, zm2).ravel()
         plane = level
         # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
         # (measured: offsets at their bound) before the normal has been corrected.
