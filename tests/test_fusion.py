@@ -229,6 +229,39 @@ def test_ground_mask_covers_floor_not_box_or_wall():
     del world
 
 
+@pytest.mark.parametrize("scale", [1.2, 0.85])
+def test_a_near_wall_does_not_pull_the_scale(scale):
+    """Hovering 5 m from a wall that fills the far half of the ground window: the wall's base looks
+    like ground seen with a smaller scale. Each frame's own estimate must stay on the ground's."""
+    from companion.fusion import _too_flat_for_ground
+    world = World(5.0, [])
+    rcfg = RangefinderConfig()
+    mount = Mount(pitch_deg=-10.0, x_m=0.1)
+    rng = np.random.default_rng(4)
+    alt, roll, pitch = 2.0, 0.0, 0.0
+    z = true_depth(world, HALF, mount, alt, roll, pitch)
+    floor_only = true_depth(World(1e6, []), HALF, mount, alt, roll, pitch)
+    wall = np.isfinite(z) & (z < 0.95 * floor_only)
+    assert wall[HALF.height // 2:].mean() > 0.2              # the wall is in the lower (ground) half
+    r = laser_range_m(world, rcfg, alt, roll, pitch)
+    for i in range(5):
+        fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())   # a fresh estimate from each frame
+        cam = camera_depth(z, scale, 0.0, rng, intr=HALF)
+        res = fusion.update(DepthFrame(0.1 * i, cam, HALF, mount, "test", i),
+                            RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                            Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
+        assert res.state == "fused"
+        assert abs(res.scale / scale - 1.0) < 0.02, (i, res.scale)
+    # The test itself: scale-invariant, the wall flat, the floor not.
+    a = _too_flat_for_ground(z.astype(np.float64), floor_only.astype(np.float64), k=6)
+    b = _too_flat_for_ground(1.3 * z.astype(np.float64), floor_only.astype(np.float64), k=6)
+    assert np.array_equal(a, b)
+    inner = np.zeros_like(wall)
+    inner[8:-8] = True
+    floor = inner & np.isfinite(z) & np.isclose(z, floor_only, rtol=1e-4)
+    assert a[inner & wall & (floor_only < 20)].mean() > 0.8 and a[floor].mean() < 0.02
+
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)
