@@ -3,6 +3,7 @@
     python -m sitl.measure fps        # frames per second at 640x360 (median of repeats)
     python -m sitl.measure zed        # statistics of the real ZED 2i sample vs simulated depth
     python -m sitl.measure wall       # approach-wall stopping distances at 0.3, 3, 30 lux
+    python -m sitl.measure fusion     # laser-scale fusion vs a camera scaled 10-20 % wrong (docs/hardware.md)
     python -m sitl.measure all --json OUT
 
 ``depth_stats`` is the yardstick for the comparison: hole fraction, the left band the matcher
@@ -181,9 +182,66 @@ def measure_wall(lux_levels=(0.1, 0.3, 3.0, 30.0), autopilot: str = "ardupilot",
     return rows
 
 
+def _depth_ratio(depth_m: np.ndarray, truth_m: np.ndarray) -> float:
+    """Median of measured / true depth over pixels valid in both, within 10 m (the laser-checked ground)."""
+    ok = np.isfinite(depth_m) & np.isfinite(truth_m) & (truth_m < 10.0)
+    return float(np.median(depth_m[ok] / truth_m[ok]))
+
+
+def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
+                  resolution: str = "640x360", seed: int = 0) -> dict:
+    """Fly over the yard toward its wall (1.5 m/s, climbing, wobbling) with the simulated camera's
+    depth made ``scale * Z + offset_m``; per frame, the fused and the unfused median depth ratio."""
+    from companion.config import CameraConfig, FusionConfig, RangefinderConfig
+    from companion.frame import Attitude, Mount
+    from companion.fusion import ScaleFusion
+    from .camera import StereoCamera
+    from .lidar import LidarLite, to_range_sample
+    from .scene import get_scene
+    from .vehicle import VehicleState
+    scene = get_scene("yard")
+    cam = StereoCamera(scene, resolution, mount=Mount(pitch_deg=-15.0, x_m=0.1))
+    laser = LidarLite(scene, mount=Mount(z_m=0.05), seed=seed + 1)
+    rng = np.random.default_rng(seed)
+    fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    fused, unfused = [], []
+    for i in range(frames):
+        t = i / fps
+        state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
+                             math.radians(3.0 * math.sin(t)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t)))
+        frame = cam.capture(state, t, lux, rng, seq=i)
+        depth = frame.depth_m.copy()
+        fin = np.isfinite(depth)
+        depth[fin] = scale * depth[fin] + offset_m
+        res = fusion.update(frame.with_depth(depth), to_range_sample(laser.measure(state, t)),
+                            Attitude(t, state.roll_rad, state.pitch_rad), t + 0.01)
+        fused.append(_depth_ratio(res.frame.depth_m, frame.truth_m))
+        unfused.append(_depth_ratio(depth, frame.truth_m))
+    err = [abs(r - 1.0) * 100.0 for r in fused]
+    two_s = int(round(2.0 * fps))
+    return {"scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,
+            "fused_err_pct_mean": round(float(np.mean(err)), 2),
+            "fused_err_pct_max_first_2s": round(max(err[:two_s]), 2),
+            "fused_err_pct_max_after_2s": round(max(err[two_s:]), 2) if frames > two_s else None,
+            "within_2pct_from_s": next((round(i / fps, 2) for i in range(frames) if max(err[i:]) < 2.0), None),
+            "unfused_err_pct_mean": round(float(np.mean([abs(r - 1.0) * 100.0 for r in unfused])), 2)}
+
+
+def measure_fusion(lux_levels=(300.0, 3.0), frames: int = 60) -> list[dict]:
+    """The issue's target: scale errors of 10, 15, 20 % either way, with and without a 4 cm offset,
+    and the sensor's own floor (scale 1, no offset)."""
+    rows = []
+    for lux in lux_levels:
+        for scale in (1.0, 1.10, 1.15, 1.20, 0.90, 0.85, 0.80):
+            for off in ((0.0,) if scale == 1.0 else (0.0, 0.04)):
+                rows.append(fusion_flight(scale, off, lux, frames))
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl.measure")
-    ap.add_argument("what", choices=("fps", "zed", "wall", "all"))
+    ap.add_argument("what", choices=("fps", "zed", "wall", "fusion", "all"))
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--autopilot", default="ardupilot", choices=("ardupilot", "px4"))
     a = ap.parse_args(argv)
@@ -194,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         res["zed"] = measure_zed()
     if a.what in ("wall", "all"):
         res["wall"] = measure_wall(autopilot=a.autopilot)
+    if a.what in ("fusion", "all"):
+        res["fusion"] = measure_fusion()
     text = json.dumps(res, indent=1)
     print(text)
     if a.json:
