@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from sitl.fake_autopilot import FakeAutopilot
 from tests.test_daemon import free_port
@@ -58,11 +60,17 @@ def test_soak_memory_flat_and_no_errors(tmp_path):
                 proc.kill()
         summary = fake.summary()
     assert proc.returncode == 0, out
-    base = [mb for t, mb in samples if WARMUP_S - 5 <= t <= WARMUP_S]
-    late = [mb for t, mb in samples if t > WARMUP_S]
-    growth = max(late) - min(base)
-    print(f"soak {SOAK_S:.0f} s: RSS {min(base):.1f} MB after warm-up, max {max(late):.1f} MB later, "
-          f"growth {growth:.2f} MB; samples (s, MB): "
+    # Growth = steady level at the end minus the steady level after warm-up (medians of the first and
+    # last fifth of the measured part, as `companion bench` does); a leak moves the median, a transient
+    # allocation (a frame chunk being compressed, a burst in the recorder's queue) only the peak.
+    after = [mb for t, mb in samples if t > WARMUP_S]
+    fifth = max(1, len(after) // 5)
+    base, end = statistics.median(after[:fifth]), statistics.median(after[-fifth:])
+    growth, peak = end - base, max(after) - base
+    if os.environ.get("COMPANION_SOAK_SAMPLES"):
+        Path(os.environ["COMPANION_SOAK_SAMPLES"]).write_text(json.dumps(samples))
+    print(f"soak {SOAK_S:.0f} s: RSS {base:.1f} MB after warm-up, {end:.1f} MB at the end, growth "
+          f"{growth:.2f} MB, peak +{peak:.2f} MB; samples (s, MB): "
           + ", ".join(f"{t:.0f}:{mb:.1f}" for t, mb in samples[:: max(1, len(samples) // 12)]))
     (run,) = run_dirs(log_dir)
     events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
@@ -74,4 +82,5 @@ def test_soak_memory_flat_and_no_errors(tmp_path):
     assert events[-1]["kind"] == "stop" and stats["write_errors"] == 0 and stats["records_dropped"] == 0
     assert summary["violations"] == []
     assert summary["messages"]["OBSTACLE_DISTANCE"]["count"] > 15 * (SOAK_S - 5)
-    assert growth < 5.0, samples
+    assert growth < 5.0, f"RSS grew {growth:.2f} MB"
+    assert peak < 20.0, f"RSS peaked {peak:.2f} MB above its post-warm-up level"
