@@ -188,23 +188,23 @@ def _depth_ratio(depth_m: np.ndarray, truth_m: np.ndarray) -> float:
     return float(np.median(depth_m[ok] / truth_m[ok]))
 
 
-def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
-                  resolution: str = "640x360", seed: int = 0) -> dict:
-    """Fly over the yard toward its wall (1.5 m/s, climbing, wobbling) with the simulated camera's
-    depth made ``scale * Z + offset_m``; per frame, the fused and the unfused median depth ratio."""
+def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
+                  resolution: str = "640x360", seed: int = 0, faults=None):
+    """Fly over the yard toward its wall (1.5 m/s, climbing 0.2 m/s, wobbling) with the simulated
+    camera's depth made ``scale * Z + offset_m`` and the simulated LIDAR-Lite pointing down; yields
+    (FusionResult, the mis-scaled camera depth, the true depth) per frame."""
     from companion.config import CameraConfig, FusionConfig, RangefinderConfig
     from companion.frame import Attitude, Mount
     from companion.fusion import ScaleFusion
     from .camera import StereoCamera
-    from .lidar import LidarLite, to_range_sample
+    from .lidar import LidarFaults, LidarLite, to_range_sample
     from .scene import get_scene
     from .vehicle import VehicleState
     scene = get_scene("yard")
     cam = StereoCamera(scene, resolution, mount=Mount(pitch_deg=-15.0, x_m=0.1))
-    laser = LidarLite(scene, mount=Mount(z_m=0.05), seed=seed + 1)
+    laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults or LidarFaults(), seed=seed + 1)
     rng = np.random.default_rng(seed)
     fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
-    fused, unfused = [], []
     for i in range(frames):
         t = i / fps
         state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
@@ -215,8 +215,16 @@ def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, f
         depth[fin] = scale * depth[fin] + offset_m
         res = fusion.update(frame.with_depth(depth), to_range_sample(laser.measure(state, t)),
                             Attitude(t, state.roll_rad, state.pitch_rad), t + 0.01)
-        fused.append(_depth_ratio(res.frame.depth_m, frame.truth_m))
-        unfused.append(_depth_ratio(depth, frame.truth_m))
+        yield res, depth, frame.truth_m
+
+
+def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
+                  resolution: str = "640x360", seed: int = 0) -> dict:
+    """One fusion_frames flight summarised: fused and unfused error per frame (median depth ratio)."""
+    fused, unfused = [], []
+    for res, depth, truth in fusion_frames(scale, offset_m, lux, frames, fps, resolution, seed):
+        fused.append(_depth_ratio(res.frame.depth_m, truth))
+        unfused.append(_depth_ratio(depth, truth))
     err = [abs(r - 1.0) * 100.0 for r in fused]
     two_s = int(round(2.0 * fps))
     return {"scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,

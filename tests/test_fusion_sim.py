@@ -8,40 +8,15 @@ median ratio of fused to true depth. Images are 320x180 to keep the test fast.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
-from companion.config import CameraConfig, FusionConfig, RangefinderConfig
-from companion.frame import Attitude, Mount
-from companion.fusion import ScaleFusion
-from sitl.camera import StereoCamera
-from sitl.lidar import LidarFaults, LidarLite, to_range_sample
-from sitl.scene import get_scene
-from sitl.vehicle import VehicleState
+from sitl.lidar import LidarFaults
+from sitl.measure import fusion_frames
 
 
 def fly(scale, offset_m, lux, frames=12, fps=15.0, faults=LidarFaults(), seed=0):
-    scene = get_scene("yard")
-    cam = StereoCamera(scene, "320x180", mount=Mount(pitch_deg=-15.0, x_m=0.1))
-    laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults, seed=seed + 1)
-    rng = np.random.default_rng(seed)
-    fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
-    out = []
-    for i in range(frames):
-        t = i / fps
-        state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
-                             math.radians(3.0 * math.sin(t)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t)))
-        frame = cam.capture(state, t, lux, rng, seq=i)
-        depth = frame.depth_m.copy()
-        fin = np.isfinite(depth)
-        depth[fin] = scale * depth[fin] + offset_m
-        sample = to_range_sample(laser.measure(state, t))
-        res = fusion.update(frame.with_depth(depth), sample, Attitude(t, state.roll_rad, state.pitch_rad),
-                            t + 0.01)
-        out.append((res, depth, frame.truth_m))
-    return out
+    return list(fusion_frames(scale, offset_m, lux, frames, fps, "320x180", seed, faults))
 
 
 def ratio(depth, truth):
