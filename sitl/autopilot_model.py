@@ -112,7 +112,9 @@ def violation_code(text: str) -> str:
 
 def _wrap360(a: float) -> float:
     a = math.fmod(a, 360.0)
-    return a + 360.0 if a < 0 else a
+    if a < 0:
+        a += 360.0
+    return 0.0 if a >= 360.0 else a        # -1e-16 + 360 rounds to exactly 360
 
 
 @dataclass(frozen=True)

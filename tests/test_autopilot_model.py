@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from companion.errors import ConfigError
 from companion.link import new_mav
@@ -388,6 +388,9 @@ _u16 = st.integers(0, 65535)
 
 
 @settings(max_examples=150, deadline=None)
+# Found by hypothesis: an increment of -6e-16 deg put a sector at exactly 360.0 deg (-1e-16 + 360 rounds).
+@example(flavour="ardupilot", d=[0] * 44 + [1] + [0] * 27, inc=0, inc_f=-6.354232059042908e-16, offset=0.0, frame=0, lo=0, hi=1,
+         t_s=0.0, vx=0.0, vy=0.0)
 @given(flavour=st.sampled_from(["ardupilot", "px4"]), d=st.lists(_u16, min_size=72, max_size=72),
        inc=st.integers(0, 255), inc_f=st.floats(-400, 400, allow_nan=False, width=32),
        offset=st.floats(-720, 720, allow_nan=False, width=32), frame=st.integers(0, 25), lo=_u16, hi=_u16,
