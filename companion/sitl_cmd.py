@@ -57,6 +57,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
+def _enhancer_label(cfg) -> str:
+    """The enhancer's name as users should read it: 'default' resolved to what it stands for."""
+    if cfg.enhancer.name != "default":
+        return cfg.enhancer.name
+    from .enhance import default_name
+    return default_name(cfg.enhancer)
+
+
 def _write_json(path: str | None, data: dict) -> None:
     if path:
         Path(path).write_text(json.dumps(data, indent=2, default=str) + "\n")
@@ -97,7 +105,7 @@ def run(args) -> int:
         daemon.status_line = status_line
     print(f"companion sitl: {cfg.link.url} -> "
           f"{'fake ' + args.autopilot + ' autopilot' if fake else 'external endpoint'}, "
-          f"enhancer {cfg.enhancer.name}, {duration_s:g} s")
+          f"enhancer {_enhancer_label(cfg)}, {duration_s:g} s")
     try:
         daemon.run(duration_s)
     finally:
@@ -187,7 +195,7 @@ def _run_scenario(args) -> int:
     recorder = open_recorder(cfg, sys.argv, "sitl", clock=sim_clock)
     outcome = None
     try:
-        outcome = run_scenario(args.scenario, light_lux=args.light, enhancer=cfg.enhancer.name,
+        outcome = run_scenario(args.scenario, light_lux=args.light, enhancer=_enhancer_label(cfg),
                                autopilot=args.autopilot, seed=args.seed, duration_s=args.duration, cfg=cfg,
                                recorder=recorder, progress=sim_clock.progress)
     except Exception as exc:
