@@ -349,13 +349,13 @@ class ScaleFusion:
         gx, gy = np.meshgrid(xn[0, ::stride].astype(np.float64), yn[::stride, 0].astype(np.float64))
         xs, ys = gx.ravel(), gy.ravel()
         level = (n_cam, d_m)
-        flat = _too_flat_for_ground(zm2, predicted_ground_depth(n_cam, d_m, gx, gy),
-                                    k=max(1, round(FLATNESS_SPAN_PX / stride)))
+        zp_level = predicted_ground_depth(n_cam, d_m, gx, gy)
+        flat = _too_flat_for_ground(zm2, zp_level, k=max(1, round(FLATNESS_SPAN_PX / stride)))
         zm = np.where(flat, np.nan, zm2).ravel()
         plane = level
         # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
         # (measured: offsets at their bound) before the normal has been corrected.
-        zp_best = predicted_ground_depth(*plane, xs, ys).astype(np.float64)
+        zp_best = zp_level.ravel().astype(np.float64)
         first = self._fit_scale(zm, zp_best, allow_offset=False)
         if first is None:
             return None, level

@@ -95,7 +95,7 @@ def run(args) -> int:
         from sitl.fake_autopilot import FakeAutopilot
         port = _free_udp_port()
         fake = FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour=args.autopilot,
-                             **(_world_flight(world, args) if world else {}))
+                             **(_world_flight(world, args.autopilot, duration_s) if world else {}))
         fake.start()
         base["link.url"] = f"udpout:127.0.0.1:{port}"
     cfg = config_from_args(args, base)
@@ -135,16 +135,15 @@ WORLD_FLIGHTS = {
 }
 
 
-def _world_flight(world: str, args) -> dict:
+def _world_flight(world: str, autopilot: str, duration_s: float) -> dict:
     """FakeAutopilot arguments for flying ``world``: mission, start, avoidance margin, clearance."""
     from sitl.fake_autopilot import Leg
     from sitl.scenarios import clearance_m, obstacle_indices
     from sitl.scene import get_scene
     start_ned, speed_mps, margin_m = WORLD_FLIGHTS[world]
-    duration_s = 20.0 if args.duration is None else args.duration
     scene = get_scene(world)
     indices = obstacle_indices(scene)
-    param = {"ardupilot": "AVOID_MARGIN", "px4": "CP_DIST"}[args.autopilot]
+    param = {"ardupilot": "AVOID_MARGIN", "px4": "CP_DIST"}[autopilot]
     return {"mission": [Leg(duration_s + 5.0, speed_mps, 0.0, 0.0)], "start_ned": start_ned,
             "params": {param: margin_m}, "clearance": lambda pos: clearance_m(scene, pos, indices)}
 

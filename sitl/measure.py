@@ -182,7 +182,7 @@ def measure_wall(lux_levels=(0.1, 0.3, 3.0, 30.0), autopilot: str = "ardupilot",
     return rows
 
 
-def _depth_ratio(depth_m: np.ndarray, truth_m: np.ndarray) -> float:
+def depth_ratio(depth_m: np.ndarray, truth_m: np.ndarray) -> float:
     """Median of measured / true depth over pixels valid in both, within 10 m (the laser-checked ground)."""
     ok = np.isfinite(depth_m) & np.isfinite(truth_m) & (truth_m < 10.0)
     return float(np.median(depth_m[ok] / truth_m[ok]))
@@ -223,8 +223,8 @@ def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, f
     """One fusion_frames flight summarised: fused and unfused error per frame (median depth ratio)."""
     fused, unfused = [], []
     for res, depth, truth in fusion_frames(scale, offset_m, lux, frames, fps, resolution, seed):
-        fused.append(_depth_ratio(res.frame.depth_m, truth))
-        unfused.append(_depth_ratio(depth, truth))
+        fused.append(depth_ratio(res.frame.depth_m, truth))
+        unfused.append(depth_ratio(depth, truth))
     err = [abs(r - 1.0) * 100.0 for r in fused]
     two_s = int(round(2.0 * fps))
     return {"scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,

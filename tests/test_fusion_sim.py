@@ -12,16 +12,11 @@ import numpy as np
 import pytest
 
 from sitl.lidar import LidarFaults
-from sitl.measure import fusion_frames
+from sitl.measure import depth_ratio as ratio, fusion_frames
 
 
 def fly(scale, offset_m, lux, frames=12, fps=15.0, faults=LidarFaults(), seed=0):
     return list(fusion_frames(scale, offset_m, lux, frames, fps, "320x180", seed, faults))
-
-
-def ratio(depth, truth):
-    ok = np.isfinite(depth) & np.isfinite(truth) & (truth < 10.0)
-    return float(np.median(depth[ok] / truth[ok]))
 
 
 @pytest.mark.parametrize("scale,offset_m", [(1.20, 0.05), (0.85, 0.0)])
