@@ -91,7 +91,10 @@ def test_sitl_flies_the_yard_and_stops_at_the_wall(tmp_path):
     # boundary our sectors draw is not exactly square to the flight): judge the approach, not the speed.
     assert not flight["collided"]
     assert 8.0 < flight["pos_ned"][0] < 12.0 - 1.2       # it flew most of the way and held off the wall
-    assert 1.2 < flight["min_clearance_m"] < 2.3         # stopping near the 2 m margin
+    # Stopping near the 2 m margin (+0.1 m camera offset). Real-time frame timing moves the stop:
+    # 2.03-2.31 m measured over 9 runs, so the upper bound leaves room for stopping a little early,
+    # which is safe; the lower one is what would be dangerous.
+    assert 1.2 < flight["min_clearance_m"] < 2.6
     assert summary["autopilot"]["violations"] == []
     assert summary["companion"]["frames"] > 20
     assert summary["companion"]["errors"] == {}
