@@ -470,15 +470,23 @@ def uvc_params(**override):
     """MatcherParams exactly as UvcSource builds them from the default camera config."""
     import dataclasses
     from .config import CameraConfig
-    from .stereo import MatcherParams
+    from .sources.uvc import matcher_params
     cam = dataclasses.replace(CameraConfig(), **override)
-    nd = cam.num_disparities // cam.match_scale if cam.match_scale > 1 else cam.num_disparities
-    nd = max(16, nd // 16 * 16)
-    return cam, MatcherParams(cam.stereo_matcher, nd, cam.block_size, min_depth_m=cam.min_depth_m,
-                              max_depth_m=cam.max_depth_m)
+    return cam, matcher_params(cam)
 
 
-def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("bm", {"stereo_matcher": "bm"}),
+def subpixel_bias(frac: np.ndarray, signed_px: np.ndarray, bins: int = 5) -> float:
+    """Pixel locking: the largest |median disparity error| over bins of the true disparity's fractional
+    part (0 for an unbiased matcher; OpenCV's parabola fit gives 0.1-0.2 px)."""
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    meds = [np.median(signed_px[(frac >= a) & (frac < b)]) for a, b in zip(edges[:-1], edges[1:])
+            if np.any((frac >= a) & (frac < b))]
+    return float(max(abs(m) for m in meds)) if meds else float("nan")
+
+
+def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("subpixel=sgbm", {"subpixel": "sgbm"}),
+                                                         ("no texture test", {"subpixel": "sgbm", "texture_excess": 0.0}),
+                                                         ("bm", {"stereo_matcher": "bm"}),
                                                          ("match_scale=2", {"match_scale": 2}))) -> dict:
     import cv2
     from .stereo import StereoMatcher
@@ -490,7 +498,7 @@ def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("bm", {
         cam, params = uvc_params(**override)
         matcher = StereoMatcher(params)
         k = cam.match_scale
-        times, cover, epe, bad2, in_range = [], [], [], [], []
+        times, cover, epe, bad2, in_range, frac, signed = [], [], [], [], [], [], []
         for scene, left, right, gt, _s, _calib in scenes:
             def match():
                 if k == 1:
@@ -507,15 +515,21 @@ def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("bm", {
             got = has & np.isfinite(disp) & (disp > 0)
             cover.append(got.sum() / max(1, has.sum()))
             err = np.abs(disp[got] - gt[got])
+            inl = err < 2.0
+            frac.append(gt[got][inl] % 1.0)
+            signed.append((disp[got] - gt[got])[inl])
             epe.append(float(err.mean()) if err.size else float("nan"))
             bad2.append(float((err > 2.0).mean()) if err.size else float("nan"))
             in_range.append(float((gt[has] < params.num_disparities).mean()))
         st = stats_ms(times)
+        bias = subpixel_bias(np.concatenate(frac), np.concatenate(signed))
         out["variants"][label] = {"matcher": params.matcher, "num_disparities": params.num_disparities,
                                   "block_size": params.block_size, "match_scale": k,
                                   "time": st, "fps": 1000.0 / st["p50_ms"],
                                   "coverage": float(np.mean(cover)), "epe_px": float(np.nanmean(epe)),
                                   "bad2": float(np.nanmean(bad2)),
+                                  "inlier_median_px": float(np.median(np.abs(np.concatenate(signed)))),
+                                  "subpixel_bias_px": bias,
                                   "gt_within_search_range": float(np.mean(in_range))}
     return out
 
@@ -596,7 +610,11 @@ def table(res: dict) -> str:
             for label, v in u["variants"].items():
                 lines.append(f"  {label:14s} {v['matcher']} {v['num_disparities']} disp, block {v['block_size']}: "
                              f"{_f(v['fps'], '{:.1f}')} fps ({_f(v['time']['p50_ms'])} ms), coverage "
-                             f"{100 * v['coverage']:.1f} %, EPE {_f(v['epe_px'])} px, bad-2px {100 * v['bad2']:.1f} %")
+                             f"{100 * v['coverage']:.1f} %, EPE {_f(v['epe_px'])} px, bad-2px {100 * v['bad2']:.1f} %, "
+                             f"inliers' median error {_f(v['inlier_median_px'], '{:.3f}')} px, sub-pixel bias "
+                             f"{_f(v['subpixel_bias_px'], '{:.3f}')} px")
+            lines.append("  (inliers: errors under 2 px; sub-pixel bias: the largest median error over bins of the "
+                         "true disparity's fractional part)")
             lines.append(f"  (ground truth within the search range: "
                          f"{100 * u['variants']['default']['gt_within_search_range']:.0f} % of pixels)")
             lines.append("")

@@ -67,6 +67,12 @@ class CameraConfig:
     block_size: int = setting(5, "uvc: matching window in pixels (odd)", lo=3, hi=21)
     match_scale: int = setting(1, "uvc: match at 1/N of the output size and upsample (2 is about 4x faster, "
                                   "coarser)", choices=(1, 2))
+    subpixel: str = setting("lk", "uvc: sub-pixel disparity -- 'lk' refines the matcher's value on the images "
+                                  "(removes the pull toward whole pixels, 4-6 % of depth at 6-10 m), 'sgbm' "
+                                  "keeps OpenCV's parabola fit", choices=("lk", "sgbm"))
+    texture_excess: float = setting(1.0, "uvc: keep a match only where the image's local variance exceeds the "
+                                         "sensor noise variance by this fraction (0 disables; in the dark the "
+                                         "matcher otherwise matches noise on flat surfaces)", lo=0.0, hi=100.0)
     min_depth_m: float = setting(0.3, "nearest depth the camera can measure", lo=0.05, hi=5.0)
     max_depth_m: float = setting(20.0, "farthest depth the camera reports", lo=1.0, hi=40.0)
     sim_scene: str = setting("simple", "camera.source = sim: 'simple' (an analytic moving scene, camera "

@@ -11,6 +11,15 @@ simulator's matcher with the same conventions). Depth is Z along the optical axi
 
 Two OpenCV matchers: ``sgbm`` (semi-global, 3-way mode: dense, the default) and ``bm`` (block
 matching: faster, sparser, needs texture).
+
+Sub-pixel refinement (``subpixel = "lk"``, the default). OpenCV's matchers interpolate the sub-pixel
+disparity with a parabola through aggregated costs, which pulls estimates toward whole pixels
+("pixel locking"): on the simulated ZED at 3 lux the error swings by +-0.2 px with the fractional part
+of the true disparity. At 6-10 m the disparity is only 3-5 px, so that is 4-6 % of depth, correlated
+over whole surfaces -- an error no per-frame scale correction can remove; on the real Middlebury pairs
+it is -0.09..+0.15 px. One Gauss-Newton step of a windowed 1-D Lucas-Kanade fit on the brightness-
+normalised images themselves (``refine_subpixel``) removes the bias;
+``subpixel = "sgbm"`` keeps OpenCV's value. Numbers: docs/hardware.md.
 """
 
 from __future__ import annotations
@@ -36,10 +45,17 @@ class MatcherParams:
     disp12_max_diff: int = 1
     min_depth_m: float = 0.3
     max_depth_m: float = 20.0
+    subpixel: str = "lk"                  # 'lk': refine_subpixel after matching; 'sgbm': OpenCV's own
+    texture_excess: float = 1.0           # keep matches where local variance > (1 + this) x noise variance
+    texture_window: int = 9               # ... over this window (px, odd); 0 excess disables the test
 
     def check(self) -> "MatcherParams":
         if self.matcher not in ("sgbm", "bm"):
             raise SourceError(f"camera.stereo_matcher = {self.matcher!r}: must be 'sgbm' or 'bm'")
+        if self.subpixel not in ("lk", "sgbm"):
+            raise SourceError(f"camera.subpixel = {self.subpixel!r}: must be 'lk' or 'sgbm'")
+        if self.texture_window < 3 or self.texture_window % 2 == 0:
+            raise SourceError(f"stereo texture_window = {self.texture_window}: must be odd and at least 3")
         if self.num_disparities < 16 or self.num_disparities % 16:
             raise SourceError(f"camera.num_disparities = {self.num_disparities}: must be a multiple of 16")
         if self.block_size < 3 or self.block_size % 2 == 0:
@@ -54,6 +70,7 @@ class StereoMatcher:
 
     def __init__(self, params: MatcherParams | None = None):
         self.p = (params or MatcherParams()).check()
+        self._grid_xy: tuple[np.ndarray, np.ndarray] | None = None   # pixel coordinates for the warp
         p = self.p
         if p.matcher == "sgbm":
             area = p.block_size * p.block_size
@@ -78,7 +95,20 @@ class StereoMatcher:
         raw = self._m.compute(left_u8, right_u8)          # int16, disparity x 16; < 0 = no match
         disp = raw.astype(np.float32) * np.float32(1.0 / 16.0)
         disp[raw < 0] = np.nan
+        # The texture test and the refinement's normalisation share the left image's local statistics.
+        stats = local_mean_var(left_u8, self.p.texture_window) if self.p.texture_excess > 0 else None
+        if stats is not None:              # in the dark SGBM "matches" sensor noise on flat surfaces
+            disp[~textured(left_u8, self.p.texture_window, self.p.texture_excess, stats)] = np.nan
+        if self.p.subpixel == "lk":
+            disp = refine_subpixel(disp, left_u8, right_u8, grid=self._grid(disp.shape),
+                                   left_mean_var=stats if self.p.texture_window == REFINE_NORM_PX else None)
         return disp
+
+    def _grid(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        if self._grid_xy is None or self._grid_xy[0].shape != shape:
+            h, w = shape
+            self._grid_xy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        return self._grid_xy
 
     def depth(self, left_u8: np.ndarray, right_u8: np.ndarray, fx_px: float, baseline_m: float) -> np.ndarray:
         disp = self.disparity(left_u8, right_u8)
@@ -91,4 +121,92 @@ class StereoMatcher:
         return depth
 
 
-__all__ = ["MatcherParams", "StereoMatcher"]
+_NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+def noise_sigma(img_u8: np.ndarray) -> float:
+    """Robust estimate of the image's white-noise sigma (DN) from the median |Laplacian-like| response.
+
+    The 3x3 kernel [1 -2 1; -2 4 -2; 1 -2 1] cancels smooth image content; for white noise its
+    response has sigma = 6 * sigma_n. The median (not the mean) keeps textured edges from dominating.
+    On 8-bit images the responses are integers, so the median comes from a histogram (exact, and
+    several times faster than sorting).
+    """
+    img = np.asarray(img_u8)
+    if img.dtype != np.uint8:
+        resp = cv2.filter2D(img.astype(np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
+        return float(np.median(np.abs(resp))) * 1.4826 / 6.0
+    resp = np.abs(cv2.filter2D(img, cv2.CV_16S, _NOISE_KERNEL)[1:-1, 1:-1]).ravel()
+    n = resp.size
+    if n == 0:
+        return 0.0
+    cum = np.cumsum(np.bincount(resp))
+    lo = int(np.searchsorted(cum, (n - 1) // 2 + 1))      # value of the ((n-1)//2)-th smallest
+    hi = int(np.searchsorted(cum, n // 2 + 1))            # ... and of the (n//2)-th (same when n is odd)
+    return (lo + hi) / 2.0 * 1.4826 / 6.0
+
+
+def local_mean_var(img_u8: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, variance) of the image over a window x window box, float32 HxW each."""
+    f = img_u8.astype(np.float32)
+    mean = cv2.boxFilter(f, -1, (window, window))
+    return mean, cv2.boxFilter(f * f, -1, (window, window)) - mean * mean
+
+
+def textured(img_u8: np.ndarray, window: int = 9, excess: float = 1.0,
+             mean_var: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """bool HxW: local variance (window x window) above (1 + excess) x the noise variance.
+    ``mean_var``: local_mean_var(img_u8, window) when the caller has it already."""
+    var = (mean_var or local_mean_var(img_u8, window))[1]
+    sn = max(noise_sigma(img_u8), 0.3)                # quantisation floor: 8-bit steps
+    return var > (1.0 + excess) * sn * sn
+
+
+REFINE_WINDOW_PX = 11       # Lucas-Kanade window; 7 is noisier per pixel, the bias removal is the same
+REFINE_NORM_PX = 9          # window of the local brightness normalisation
+REFINE_MAX_STEP_PX = 0.5    # the integer match is right to +-0.5 px; a larger step is noise, not a fix
+REFINE_INTERP = cv2.INTER_CUBIC  # linear interpolation blurs most at half-pixel shifts: a bias of its own
+
+
+def _normalised(img_u8: np.ndarray, size: int, mean_var=None) -> np.ndarray:
+    """(I - local mean) / local std: the two cameras' gain and offset differences cancel (as in ZNCC)."""
+    mean, var = mean_var or local_mean_var(img_u8, size)
+    return (img_u8.astype(np.float32) - mean) / np.sqrt(np.maximum(var, np.float32(1.0)))
+
+
+def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarray,
+                    window_px: int = REFINE_WINDOW_PX, max_step_px: float = REFINE_MAX_STEP_PX,
+                    grid: tuple[np.ndarray, np.ndarray] | None = None, left_mean_var=None) -> np.ndarray:
+    """Sub-pixel disparity from the images: one Gauss-Newton step of windowed 1-D Lucas-Kanade.
+
+    On brightness-normalised images ``L``, ``R`` with ``L(x) = R(x - d)``, the right image warped by the
+    current disparity, ``Rw``, and its horizontal gradient there, ``G``, the step that minimises
+    ``sum (L - R(x - d - s))^2`` over a window is ``s = -sum(G (L - Rw)) / sum(G^2)``. Only matched
+    pixels enter the sums (holes do not pull their neighbours), the step is bounded by ``max_step_px``,
+    windows without gradient keep the matcher's value and holes stay NaN. float32 HxW in and out.
+    ``grid``: the pixel coordinates (xs, ys) for the warp; ``left_mean_var``: local_mean_var(left_u8,
+    REFINE_NORM_PX) when the caller has it.
+    """
+    ok = np.isfinite(disp_px)
+    if not ok.any():
+        return disp_px
+    xs, ys = grid if grid is not None else np.meshgrid(np.arange(disp_px.shape[1], dtype=np.float32),
+                                                       np.arange(disp_px.shape[0], dtype=np.float32))
+    d = cv2.patchNaNs(disp_px.copy(), 0.0)
+    left = _normalised(left_u8, REFINE_NORM_PX, left_mean_var)
+    right = _normalised(right_u8, REFINE_NORM_PX)
+    grad = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    map_x = cv2.subtract(xs, d)
+    warped = cv2.remap(right, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
+    g = cv2.remap(grad, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
+    g = cv2.multiply(g, ok.astype(np.float32))
+    size = (window_px, window_px)
+    num = cv2.boxFilter(cv2.multiply(g, cv2.subtract(left, warped)), -1, size, normalize=False)
+    den = cv2.boxFilter(cv2.multiply(g, g), -1, size, normalize=False)
+    step = cv2.divide(num, cv2.max(den, 1e-6), scale=-1.0)
+    step[den <= 1e-6] = 0.0                   # no gradient in the window: nothing to fit
+    np.clip(step, -max_step_px, max_step_px, out=step)
+    return disp_px + step                     # NaN stays NaN
+
+
+__all__ = ["MatcherParams", "StereoMatcher", "refine_subpixel", "noise_sigma", "textured", "local_mean_var"]

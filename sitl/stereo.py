@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from companion.errors import DataError
+from companion.stereo import noise_sigma, textured   # one texture test for the live and the simulated matcher
 
 
 @dataclass(frozen=True)
@@ -94,26 +95,6 @@ def match_disparity(left_u8: np.ndarray, right_u8: np.ndarray, params: StereoPar
     if p.texture_excess > 0:
         disp[~textured(left, p.texture_window, p.texture_excess)] = np.nan
     return disp
-
-
-def noise_sigma(img_u8: np.ndarray) -> float:
-    """Robust estimate of the image's white-noise sigma (DN) from the median |Laplacian-like| response.
-
-    The 3x3 kernel [1 -2 1; -2 4 -2; 1 -2 1] cancels smooth image content; for white noise its
-    response has sigma = 6 * sigma_n. The median (not the mean) keeps textured edges from dominating.
-    """
-    k = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
-    resp = cv2.filter2D(img_u8.astype(np.float32), -1, k)[1:-1, 1:-1]
-    return float(np.median(np.abs(resp))) * 1.4826 / 6.0
-
-
-def textured(img_u8: np.ndarray, window: int = 9, excess: float = 1.0) -> np.ndarray:
-    """bool HxW: local variance (window x window) above (1 + excess) x the noise variance."""
-    f = img_u8.astype(np.float32)
-    mean = cv2.boxFilter(f, -1, (window, window))
-    var = cv2.boxFilter(f * f, -1, (window, window)) - mean * mean
-    sn = max(noise_sigma(img_u8), 0.3)                # quantisation floor: 8-bit steps
-    return var > (1.0 + excess) * sn * sn
 
 
 def disparity_to_depth(disp_px: np.ndarray, fx: float, baseline_m: float, params: StereoParams | None = None,

@@ -178,7 +178,9 @@ def test_match_scale_2_is_coarser_but_consistent(tmp_path, sbs_video):
         out.append(src.read(1.0).depth_m)
         src.close()
     both = np.isfinite(out[0]) & np.isfinite(out[1])
-    assert out[1].shape == (360, 640) and both.mean() > 0.3
+    # 0.27 of the clear-day frame is matched at both scales (0.36 before the texture test refused
+    # matches on flat sky and road, where SGBM matches noise in the dark).
+    assert out[1].shape == (360, 640) and both.mean() > 0.25
     assert np.median(np.abs(out[1][both] / out[0][both] - 1.0)) < 0.05
 
 

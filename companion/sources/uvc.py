@@ -203,13 +203,7 @@ class UvcSource:
         self.seq = 0
         self.rectifier: Rectifier | None = None
         self.out_size = output_size(cfg)
-        params = MatcherParams(cfg.stereo_matcher, cfg.num_disparities // cfg.match_scale
-                               if cfg.match_scale > 1 else cfg.num_disparities, cfg.block_size,
-                               min_depth_m=cfg.min_depth_m, max_depth_m=cfg.max_depth_m)
-        if params.num_disparities % 16:
-            params = MatcherParams(params.matcher, max(16, params.num_disparities // 16 * 16), params.block_size,
-                                   min_depth_m=cfg.min_depth_m, max_depth_m=cfg.max_depth_m)
-        self.matcher = StereoMatcher(params)
+        self.matcher = StereoMatcher(matcher_params(cfg))
         self.mount = mount_of(cfg)
 
     # --- opening -----------------------------------------------------------------------------
@@ -329,5 +323,14 @@ class UvcSource:
         return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
 
 
-__all__ = ["UvcSource", "StereoCalib", "CameraCalib", "Rectifier", "read_zed_calibration", "split_side_by_side",
+def matcher_params(cfg: CameraConfig) -> MatcherParams:
+    """The matcher settings the uvc source uses for ``cfg`` (the search range scaled by match_scale
+    and rounded down to a multiple of 16)."""
+    nd = cfg.num_disparities // cfg.match_scale if cfg.match_scale > 1 else cfg.num_disparities
+    return MatcherParams(cfg.stereo_matcher, max(16, nd // 16 * 16), cfg.block_size,
+                         min_depth_m=cfg.min_depth_m, max_depth_m=cfg.max_depth_m,
+                         subpixel=cfg.subpixel, texture_excess=cfg.texture_excess)
+
+
+__all__ = ["UvcSource", "matcher_params", "StereoCalib", "CameraCalib", "Rectifier", "read_zed_calibration", "split_side_by_side",
            "ZED_MODES"]
