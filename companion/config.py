@@ -127,7 +127,7 @@ class FusionConfig:
     enabled: bool = setting(True, "correct the camera's depth scale against the laser")
     max_range_age_s: float = setting(0.2, "laser samples older than this are not used", lo=0.01, hi=2.0)
     hold_s: float = setting(2.0, "keep the last good scale this long after the laser fails", lo=0.0, hi=30.0)
-    smoothing_s: float = setting(0.5, "time constant of the scale filter", lo=0.01, hi=10.0)
+    smoothing_s: float = setting(2.0, "time constant of the scale filter", lo=0.01, hi=10.0)
     max_scale_error: float = setting(0.35, "scale corrections beyond this fraction are refused", lo=0.01,
                                      hi=1.0)
     ground_reject: bool = setting(True, "remove pixels on the predicted ground plane from obstacles")

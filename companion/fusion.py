@@ -29,12 +29,19 @@ Forward laser (``'forward'``). The beam's hit point, from the laser's position a
 to one pixel through the camera mount; the median camera depth in a small window there over the
 beam's true Z is a direct scale ratio (no offset).
 
-Raw estimates are smoothed by a scalar Kalman filter per parameter: the first good estimate is taken
-directly (fast acquisition, low trust), later ones are averaged in with a measurement noise from the
-fit's quality and the observed frame-to-frame scatter (low light), and a random-walk process noise
-sized so that at nominal noise the filter is a first-order lag of ``fusion.smoothing_s``. The
-confidence comes from the filter's variance. An estimate that jumps away from a confident value by
-more than ``GATE`` (or four standard deviations, whichever is larger) is refused as a disagreement.
+Raw estimates are combined by a Kalman filter on (scale, offset) jointly, in information form. Each
+fit contributes its information matrix (from the Tukey weights and the Z^2 noise model), which is
+singular along scale-versus-offset when the ground spans little depth: such a frame then moves only
+the depth predicted where the ground is, and the offset stays where the prior (scale 1 +- 0.35,
+offset 0 +- 0.1 m) and earlier frames put it -- two scalar filters let scale and offset run off
+together there. A fit's pixels are not independent and one frame's errors are correlated over the
+whole ground, so its information is divided by an inflation learned from the frames' own scatter
+(the innovation at the ground's weighted centre), and no frame counts for more than knowing the depth
+there to FRAME_FLOOR (1 %). The first fit is combined with the prior at a quarter of its weight (fast
+acquisition, low trust); a random-walk process noise is sized so that at nominal noise the filter is a first-order lag of ``fusion.smoothing_s``. The
+confidence comes from the scale's variance. A fit that jumps away from a confident estimate at the
+ground's centre by more than ``GATE`` (or four standard deviations, whichever is larger) is refused
+as a disagreement.
 
 Health states (``FusionResult.state``; ``reason`` says why in words):
 - ``fused``    the laser is fresh and valid and the scale was (re)estimated on this frame;
@@ -65,12 +72,18 @@ STATES = ("fused", "holding", "disagree", "unfused")
 
 GATE = 0.08                 # relative jump from a confident filtered scale refused as a disagreement
 CONFIDENT = 0.5             # the gate only applies once the filter is this confident
-SIGMA_SCALE = 0.02          # nominal 1-sigma of one frame's scale estimate (quality 1)
+SIGMA_SCALE = 0.02          # nominal 1-sigma of one frame's scale estimate: sizes the process noise
 SIGMA_OFFSET_M = 0.03       # ... and of its offset
 SPREAD_TIME_S = 1.0         # time constant of the frame-to-frame scatter estimate
+INFLATION_0 = 25.0          # a fit's pixels are not independent (matching windows overlap): its
+                            # information is divided by this until the frames' own scatter is known
+FRAME_FLOOR = 0.01          # one frame's depth at the ground's centre is never known better than 1 %:
+                            # its errors are correlated over the whole ground (low light: +-1 % a frame)
+PRIOR_SIGMA_SCALE = 0.35    # the prior the first estimate is combined with: scale 1 +- this ...
+PRIOR_SIGMA_OFFSET_M = 0.1  # ... offset 0 +- this (a ground spanning little depth cannot tell them apart)
 CONF_SIGMA = 0.04           # confidence = 1 - sigma(scale) / CONF_SIGMA (clipped)
 MAX_OFFSET_M = 0.3          # |offset| bound; a larger constant error is not a "small offset"
-FIT_SAMPLES = 4000          # pixels used by the robust fit (strided subsample; plenty for 3 parameters)
+FIT_SAMPLES = 4000          # measured pixels the robust fit subsamples to (plenty for 3 parameters)
 MIN_GROUND_PX = 40          # fewer ground inliers than this: no estimate on this frame
 OFFSET_MIN_SPREAD = 0.35    # fit an offset only when the inliers' Z_pred span (p90-p10)/median >= this
 FORWARD_WINDOW_PX = 3       # half size of the window around the forward beam's pixel
@@ -211,19 +224,25 @@ class _Estimate:
     offset_m: float
     confidence: float
     t_s: float                          # when it was last confirmed by a good raw estimate
-    var_scale: float = 0.0              # Kalman variance of scale
-    var_offset: float = 0.0             # ... and of the offset (m^2)
-    spread2: float = 0.0                # running mean of squared scale innovations (frame-to-frame noise)
-    spread2_offset: float = 0.0         # ... of the offset's (m^2)
+    cov: np.ndarray | None = None       # 2x2 covariance of (scale, offset_m)
+    inflation: float = INFLATION_0      # fit information / this = what one frame is worth (learned)
+
+    @property
+    def var_scale(self) -> float:
+        return float(self.cov[0, 0]) if self.cov is not None else 0.0
 
 
 @dataclass
 class _Raw:
     scale: float
     offset_m: float
-    quality: float                      # (0, 1]
     inliers: int
     resid: float = 0.0                  # robust residual scale of the fit (per m^2 of depth)
+    info: np.ndarray | None = None      # 2x2 information of (scale, offset) from the fit's weights
+    info_vec: np.ndarray | None = None  # ... and its information vector (info @ x = info_vec at the fit)
+    ref_pred_m: float = 0.0             # weight-centred predicted ground depth (best-determined point)
+    ref_meas_m: float = 0.0             # ... the measured depth there
+    ref_var_m2: float = 0.0             # ... and its variance from the fit
 
 
 class ScaleFusion:
@@ -343,8 +362,9 @@ class ScaleFusion:
         ground points (slopes, attitude errors) and the plane made to pass through the laser's spot
         again; the scale is refitted against that plane.
         """
-        h, w = depth.shape
-        stride = max(1, int(math.sqrt(h * w / FIT_SAMPLES)))
+        # Subsample to about FIT_SAMPLES *measured* pixels: in the dark only a few per cent of the image
+        # has depth, and a fixed stride left the fit a hundred ground points (the scale jittered by 5 %).
+        stride = max(1, int(math.sqrt(np.count_nonzero(np.isfinite(depth)) / FIT_SAMPLES)))
         zm2 = depth[::stride, ::stride].astype(np.float64)
         gx, gy = np.meshgrid(xn[0, ::stride].astype(np.float64), yn[::stride, 0].astype(np.float64))
         xs, ys = gx.ravel(), gy.ravel()
@@ -403,7 +423,11 @@ class ScaleFusion:
 
     def _fit_scale(self, zm_all: np.ndarray, zp_all: np.ndarray,
                    allow_offset: bool = True) -> tuple[_Raw, np.ndarray] | None:
-        """Robust fit of zm = scale * zp + offset on the ground candidates; (raw, weights over all)."""
+        """Robust fit of zm = scale * zp + offset on the ground candidates; (raw, weights over all).
+
+        Without ``allow_offset`` (or when the ground spans too little depth) the offset is held at the
+        current estimate's. The raw result also carries the fit's information matrix for the filter.
+        """
         ok = (np.isfinite(zm_all) & np.isfinite(zp_all) & (zm_all > self.min_depth_m)
               & (zm_all < self.max_depth_m) & (zp_all > self.min_depth_m) & (zp_all < self.max_depth_m))
         if np.count_nonzero(ok) < MIN_GROUND_PX:
@@ -426,7 +450,7 @@ class ScaleFusion:
         hist = np.convolve(hist, np.ones(5) / 5.0, mode="same")
         k = int(np.argmax(hist))
         scale = math.exp(0.5 * (edges[k] + edges[k + 1]))
-        offset = 0.0
+        offset = self._est.offset_m if self._est is not None else 0.0
         spread_px = (np.percentile(zp, 90) - np.percentile(zp, 10)) / max(np.median(zp), 1e-6)
         fit_offset = allow_offset and spread_px >= OFFSET_MIN_SPREAD
         # IRLS, Tukey biweight on residuals normalised by the Z^2 noise model and a robust sigma.
@@ -451,18 +475,22 @@ class ScaleFusion:
                 if sol[1] != offset:  # offset hit its bound: refit the scale alone with it fixed
                     scale = float(np.sum(wts * zp * (zm - offset)) / np.sum(wts * zp * zp))
             else:
-                scale = float(np.sum(wts * zp * zm) / np.sum(wts * zp * zp))
+                scale = float(np.sum(wts * zp * (zm - offset)) / np.sum(wts * zp * zp))
             if not (math.isfinite(scale) and scale > 0):
                 return None
             if abs(scale - prev[0]) < 1e-5 * scale and abs(offset - prev[1]) < 1e-5:
                 break
         inl = int(np.count_nonzero(wts))
-        # Quality: enough inliers, and a tight fit (s_n is the residual scale per metre^2 of depth).
-        n_q = min(1.0, inl / (0.25 * FIT_SAMPLES))
-        spread_q = min(1.0, max(0.2, 0.02 / s_n))
         full = np.zeros_like(zm_all)
         full[idx] = wts
-        return _Raw(scale, offset, max(0.05, n_q * spread_q), inl, s_n), full
+        # Information of (scale, offset) under zm ~ N(scale zp + offset, (s_n sig)^2) with the Tukey
+        # weights: singular along scale-vs-offset when the ground spans little depth, which is right.
+        wn = wts / (s_n * s_n)
+        sw, swz, swzz = float(np.sum(wn)), float(np.sum(wn * zp)), float(np.sum(wn * zp * zp))
+        info = np.array([[swzz, swz], [swz, sw]])
+        info_vec = np.array([float(np.sum(wn * zp * zm)), float(np.sum(wn * zm))])
+        return _Raw(scale, offset, inl, s_n, info, info_vec,
+                    swz / sw, info_vec[1] / sw, 1.0 / sw), full
 
     def _fit_forward(self, depth: np.ndarray, mount: Mount, intr: Intrinsics, range_m: float) -> _Raw | None:
         hit_b = self.laser_pos_b + range_m * np.array([1.0, 0.0, 0.0])
@@ -485,8 +513,13 @@ class ScaleFusion:
         spread = float(np.median(np.abs(vals - z_meas))) / z_meas
         if spread > 0.05:        # the window straddles an edge: the beam's surface is ambiguous
             return None
-        q = (vals.size / win.size) * (1.0 - spread / 0.05)
-        return _Raw(z_meas / float(x_c[2]), 0.0, max(0.05, q), int(vals.size))
+        # One depth measures the scale only (z_meas = scale * z, the offset is not observed): the
+        # information is on the scale alone, from the window's scatter (floored at 0.2 %).
+        z = float(x_c[2])
+        var_m = max(1.4826 * spread * z_meas, 0.002 * z_meas) ** 2 / vals.size
+        info = np.array([[z * z / var_m, 0.0], [0.0, 0.0]])
+        return _Raw(z_meas / z, 0.0, int(vals.size), spread, info,
+                    np.array([z * z_meas / var_m, 0.0]), z, z_meas, var_m)
 
     # --- filter and health ------------------------------------------------------------------
     def _advance(self, raw: _Raw | None, problem: str | None, now_s: float) -> tuple[str, str]:
@@ -500,35 +533,47 @@ class ScaleFusion:
         if abs(raw.scale - 1.0) > self.cfg.max_scale_error:
             return "disagree", (f"laser and camera disagree: scale {raw.scale:.3f} beyond "
                                 f"{self.cfg.max_scale_error:.2f}")
-        r_s = (SIGMA_SCALE / raw.quality) ** 2
-        r_o = (SIGMA_OFFSET_M / raw.quality) ** 2
-        if est is not None:
-            r_s = max(r_s, est.spread2)          # low light: frames scatter more than their fit says
-            r_o = max(r_o, est.spread2_offset)
-            innov = raw.scale - est.scale
-            innov_o = raw.offset_m - est.offset_m
-            gate = max(GATE * est.scale, 4.0 * math.sqrt(est.var_scale + r_s))
-            if est.confidence >= CONFIDENT and abs(innov) > gate:
-                return "disagree", f"scale jumped from {est.scale:.3f} to {raw.scale:.3f}"
         if est is None:
-            # The first estimate is taken as it is (fast acquisition) but trusted like a quarter of a
-            # frame, so the next frames outvote it and the jump gate waits for a confirmed value; then
-            # a scalar Kalman filter per parameter averages frames in.
-            self._est = _Estimate(raw.scale, raw.offset_m, 0.0, now_s, 4.0 * r_s, 4.0 * r_o, r_s, r_o)
-            self._est.confidence = _confidence(r_s)
+            # The first fit is combined with a weak prior (scale 1, offset 0) and trusted like a quarter
+            # of a frame: fast acquisition, the next frames outvote it, and the jump gate waits for a
+            # confirmed value. Where the ground cannot separate scale from offset, the prior holds the
+            # offset near 0 instead of letting it run off with the scale.
+            prior = np.diag([PRIOR_SIGMA_SCALE ** -2, PRIOR_SIGMA_OFFSET_M ** -2])
+            w = 0.25 / max(INFLATION_0, (FRAME_FLOOR * raw.ref_pred_m) ** 2 / max(raw.ref_var_m2, 1e-12))
+            info = prior + w * raw.info
+            x = np.linalg.solve(info, prior @ np.array([1.0, 0.0]) + w * raw.info_vec)
+            cov = np.linalg.inv(info)
+            self._est = _Estimate(float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M)), 0.0, now_s, cov)
+            self._est.confidence = _confidence(self._est.var_scale)
             return "fused", "laser fresh"
         # Random-walk process noise sized so that at the nominal noise the steady gain is dt / tau,
         # i.e. the filter behaves like a first-order lag with time constant fusion.smoothing_s.
         k_dt = dt / self.cfg.smoothing_s
-        p_s = est.var_scale + SIGMA_SCALE ** 2 * k_dt ** 2
-        p_o = est.var_offset + SIGMA_OFFSET_M ** 2 * k_dt ** 2
-        g_s, g_o = p_s / (p_s + r_s), p_o / (p_o + r_o)
-        est.scale += g_s * innov
-        est.offset_m += g_o * innov_o
-        est.var_scale, est.var_offset = (1.0 - g_s) * p_s, (1.0 - g_o) * p_o
+        p = est.cov + np.diag([SIGMA_SCALE ** 2, SIGMA_OFFSET_M ** 2]) * k_dt ** 2
+        x = np.array([est.scale, est.offset_m])
+        # Innovation where the fit is best determined: the measured depth at the ground's weighted
+        # centre against the prediction there (one number, whatever the scale/offset conditioning).
+        c_ref = np.array([raw.ref_pred_m, 1.0])
+        pred = float(c_ref @ x)
+        innov = raw.ref_meas_m - pred
+        var_pred = float(c_ref @ p @ c_ref)
+        var_meas = est.inflation * raw.ref_var_m2
+        gate = max(GATE, 4.0 * math.sqrt(var_pred + var_meas) / max(pred, 1e-6))
+        if est.confidence >= CONFIDENT and abs(innov) > gate * pred:
+            return "disagree", (f"scale jumped from {est.scale:.3f} to "
+                                f"{est.scale * raw.ref_meas_m / max(pred, 1e-6):.3f}")
+        # The frames' own scatter says what a fit is worth (low light: far less than its pixel count),
+        # and no frame is worth more than FRAME_FLOOR at the ground's centre, however many pixels it has.
         beta = 1.0 - math.exp(-dt / SPREAD_TIME_S) if dt > 0 else 0.0
-        est.spread2 += beta * (innov * innov - est.spread2)
-        est.spread2_offset += beta * (innov_o * innov_o - est.spread2_offset)
+        ref_var = max(raw.ref_var_m2, 1e-12)
+        observed = max(0.0, innov * innov - var_pred) / ref_var
+        est.inflation = max(1.0, est.inflation + beta * (observed - est.inflation))
+        factor = max(est.inflation, (FRAME_FLOOR * raw.ref_pred_m) ** 2 / ref_var)
+        p_inv = np.linalg.inv(p)
+        info = p_inv + raw.info / factor
+        est.cov = np.linalg.inv(info)
+        x = est.cov @ (p_inv @ x + raw.info_vec / factor)
+        est.scale, est.offset_m = float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M))
         est.confidence = _confidence(est.var_scale)
         est.t_s = now_s
         return "fused", "laser fresh"

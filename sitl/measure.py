@@ -188,14 +188,25 @@ def depth_ratio(depth_m: np.ndarray, truth_m: np.ndarray) -> float:
     return float(np.median(depth_m[ok] / truth_m[ok]))
 
 
+CAMERA_PATHS = ("zed", "uvc")
+
+
 def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
-                  resolution: str = "640x360", seed: int = 0, faults=None):
+                  resolution: str = "640x360", seed: int = 0, faults=None, camera: str = "zed"):
     """Fly over the yard toward its wall (1.5 m/s, climbing 0.2 m/s, wobbling) with the simulated
     camera's depth made ``scale * Z + offset_m`` and the simulated LIDAR-Lite pointing down; yields
-    (FusionResult, the mis-scaled camera depth, the true depth) per frame."""
+    (FusionResult, the mis-scaled camera depth, the true depth) per frame.
+
+    ``camera``: 'zed' = the simulated ZED's own depth (the SDK model: SGBM with OpenCV's sub-pixel
+    fit); 'uvc' = the same rendered low-light pair matched by the companion's uvc matcher with the
+    default camera settings, as UvcSource does (texture test, Lucas-Kanade sub-pixel refinement). The
+    scale error stands for a wrong baseline or focal length in the calibration, so it is applied to
+    the depth after matching in both cases."""
     from companion.config import CameraConfig, FusionConfig, RangefinderConfig
     from companion.frame import Attitude, Mount
     from companion.fusion import ScaleFusion
+    from companion.sources.uvc import matcher_params
+    from companion.stereo import StereoMatcher
     from .camera import StereoCamera
     from .lidar import LidarFaults, LidarLite, to_range_sample
     from .scene import get_scene
@@ -205,12 +216,17 @@ def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, f
     laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults or LidarFaults(), seed=seed + 1)
     rng = np.random.default_rng(seed)
     fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    if camera not in CAMERA_PATHS:
+        raise ValueError(f"camera {camera!r}: one of {', '.join(CAMERA_PATHS)}")
+    uvc = StereoMatcher(matcher_params(CameraConfig())) if camera == "uvc" else None
     for i in range(frames):
         t = i / fps
         state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
                              math.radians(3.0 * math.sin(t)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t)))
         frame = cam.capture(state, t, lux, rng, seq=i)
-        depth = frame.depth_m.copy()
+        k = frame.intrinsics
+        depth = (frame.depth_m.copy() if uvc is None else
+                 uvc.depth(frame.left_grey, frame.right_grey, k.fx, k.baseline_m))
         fin = np.isfinite(depth)
         depth[fin] = scale * depth[fin] + offset_m
         res = fusion.update(frame.with_depth(depth), to_range_sample(laser.measure(state, t)),
@@ -219,15 +235,15 @@ def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, f
 
 
 def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
-                  resolution: str = "640x360", seed: int = 0) -> dict:
+                  resolution: str = "640x360", seed: int = 0, camera: str = "zed") -> dict:
     """One fusion_frames flight summarised: fused and unfused error per frame (median depth ratio)."""
     fused, unfused = [], []
-    for res, depth, truth in fusion_frames(scale, offset_m, lux, frames, fps, resolution, seed):
+    for res, depth, truth in fusion_frames(scale, offset_m, lux, frames, fps, resolution, seed, camera=camera):
         fused.append(depth_ratio(res.frame.depth_m, truth))
         unfused.append(depth_ratio(depth, truth))
     err = [abs(r - 1.0) * 100.0 for r in fused]
     two_s = int(round(2.0 * fps))
-    return {"scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,
+    return {"camera": camera, "scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,
             "fused_err_pct_mean": round(float(np.mean(err)), 2),
             "fused_err_pct_max_first_2s": round(max(err[:two_s]), 2),
             "fused_err_pct_max_after_2s": round(max(err[two_s:]), 2) if frames > two_s else None,
@@ -235,15 +251,16 @@ def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, f
             "unfused_err_pct_mean": round(float(np.mean([abs(r - 1.0) * 100.0 for r in unfused])), 2)}
 
 
-def measure_fusion(lux_levels=(300.0, 3.0), frames: int = 60) -> list[dict]:
+def measure_fusion(lux_levels=(300.0, 3.0), frames: int = 60, cameras=CAMERA_PATHS) -> list[dict]:
     """The issue's target: scale errors of 10, 15, 20 % either way, with and without a 4 cm offset,
-    and the sensor's own floor (scale 1, no offset)."""
+    and the sensor's own floor (scale 1, no offset), for each camera path."""
     rows = []
-    for lux in lux_levels:
-        for scale in (1.0, 1.10, 1.15, 1.20, 0.90, 0.85, 0.80):
-            for off in ((0.0,) if scale == 1.0 else (0.0, 0.04)):
-                rows.append(fusion_flight(scale, off, lux, frames))
-                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    for camera in cameras:
+        for lux in lux_levels:
+            for scale in (1.0, 1.10, 1.15, 1.20, 0.90, 0.85, 0.80):
+                for off in ((0.0,) if scale == 1.0 else (0.0, 0.04)):
+                    rows.append(fusion_flight(scale, off, lux, frames, camera=camera))
+                    print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     return rows
 
 
@@ -252,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("what", choices=("fps", "zed", "wall", "fusion", "all"))
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--autopilot", default="ardupilot", choices=("ardupilot", "px4"))
+    ap.add_argument("--camera", action="append", choices=CAMERA_PATHS,
+                    help="fusion: camera path(s) to measure (default: both)")
     a = ap.parse_args(argv)
     res: dict = {}
     if a.what in ("fps", "all"):
@@ -261,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.what in ("wall", "all"):
         res["wall"] = measure_wall(autopilot=a.autopilot)
     if a.what in ("fusion", "all"):
-        res["fusion"] = measure_fusion()
+        res["fusion"] = measure_fusion(cameras=tuple(a.camera or CAMERA_PATHS))
     text = json.dumps(res, indent=1)
     print(text)
     if a.json:

@@ -183,6 +183,48 @@ def test_fused_depth_within_2_percent_within_2_s(scale, offset_m):
     assert median_rel_error(res.frame.depth_m, z) < 0.5 * median_rel_error(cam, z)
 
 
+def _fit(scale: float, offset_m: float, depths_m, n_px: int, sigma_rel: float = 0.02) -> "fusion._Raw":
+    """A ground fit as _fit_scale reports it: exact (scale, offset) seen at ``depths_m``, with n_px
+    independent pixels of relative noise sigma_rel spread over them."""
+    from companion import fusion
+    zp = np.repeat(np.asarray(depths_m, float), max(1, n_px // len(depths_m)))
+    w = 1.0 / (sigma_rel * zp) ** 2
+    zm = scale * zp + offset_m
+    info = np.array([[np.sum(w * zp * zp), np.sum(w * zp)], [np.sum(w * zp), np.sum(w)]])
+    vec = np.array([np.sum(w * zp * zm), np.sum(w * zm)])
+    return fusion._Raw(scale, offset_m, zp.size, sigma_rel, info, vec,
+                       float(np.sum(w * zp) / np.sum(w)), float(np.sum(w * zm) / np.sum(w)), float(1.0 / np.sum(w)))
+
+
+def test_filter_keeps_the_offset_when_the_ground_cannot_tell_it_from_the_scale():
+    """Ground at a single depth says only scale * Z + offset there: the filter moves along that
+    constraint from its prior (offset 0) instead of inventing an offset, and the depth it predicts
+    at that distance is the measured one."""
+    f = ScaleFusion(FusionConfig(), RangefinderConfig())
+    for i in range(30):
+        f._advance(_fit(1.15 + 0.02 * (-1) ** i, 0.2, [3.0], 3000), None, i / 15)
+    est = f._est
+    assert abs(est.offset_m) < 0.05                      # the 0.2 m "offset" is not observable here
+    assert est.scale * 3.0 + est.offset_m == pytest.approx(1.15 * 3.0 + 0.2, rel=0.01)
+    # Ground over 1.5-6 m separates them, and the filter follows.
+    for i in range(30, 120):
+        f._advance(_fit(1.15, 0.05, [1.5, 3.0, 6.0], 3000), None, i / 15)
+    assert f._est.scale == pytest.approx(1.15, abs=0.01) and f._est.offset_m == pytest.approx(0.05, abs=0.02)
+
+
+def test_one_frame_with_many_pixels_does_not_outvote_the_filter():
+    """A frame's errors are correlated over the whole ground: ten times the pixels is not ten
+    frames' worth. After a settled estimate, one biased frame (+4 %) with 20x the pixels moves the
+    scale by well under a percent."""
+    f = ScaleFusion(FusionConfig(), RangefinderConfig())
+    rng = np.random.default_rng(1)
+    for i in range(60):
+        f._advance(_fit(1.10 * (1 + 0.01 * rng.standard_normal()), 0.0, [2.0, 3.0, 4.5], 800), None, i / 15)
+    before = f._est.scale
+    f._advance(_fit(1.10 * 1.04, 0.0, [2.0, 3.0, 4.5], 16000), None, 60 / 15)
+    assert abs(f._est.scale - before) < 0.006 * before
+
+
 @pytest.mark.parametrize("slope_deg", [-6.0, 4.0, 10.0])
 def test_sloped_ground_is_fitted_not_assumed_level(slope_deg):
     # The laser measures the spot below; the camera sees ground that rises (or falls) ahead. Assuming

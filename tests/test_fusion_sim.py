@@ -36,6 +36,16 @@ def test_low_light_noisier_but_far_better_than_unfused():
     assert all(abs(ratio(cam, truth) - 1.0) > 0.15 for _, cam, truth in results)
 
 
+def test_low_light_uvc_path_within_2_percent_after_the_first_frames():
+    """3 lux through the companion's own matcher (texture test, sub-pixel refinement) at 640x360: the
+    camera's depth is then close enough to the truth that the laser's correction holds within 2 %
+    (the SDK-model depth above is limited by OpenCV's pixel locking to about 3 % in single frames)."""
+    results = list(fusion_frames(1.20, 0.05, 3.0, 30, 15.0, "640x360", 0, camera="uvc"))
+    errors = [abs(ratio(res.frame.depth_m, truth) - 1.0) for res, _, truth in results]
+    assert max(errors[5:]) < 0.02 and float(np.mean(errors)) < 0.01
+    assert all(abs(ratio(cam, truth) - 1.0) > 0.15 for _, cam, truth in results)
+
+
 def test_laser_faults_never_make_it_worse_than_unfused():
     faults = LidarFaults(no_return_p=0.2, zero_run_p=0.05, nack_p=0.1, spike_p=0.1, outages=((0.3, 0.6),))
     results = fly(1.15, 0.0, lux=300.0, frames=15, faults=faults, seed=3)
