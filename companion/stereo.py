@@ -206,7 +206,13 @@ def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarr
     step = cv2.divide(num, cv2.max(den, 1e-6), scale=-1.0)
     step[den <= 1e-6] = 0.0                   # no gradient in the window: nothing to fit
     np.clip(step, -max_step_px, max_step_px, out=step)
-    return disp_px + step                     # NaN stays NaN
+    out = disp_px + step                      # NaN stays NaN
+    # A match stays a match on the same side of zero: zero disparity (at infinity) is left alone and a
+    # positive one never becomes <= 0 (which would read as "too close" or "infinitely far").
+    pos = disp_px > 0
+    out[~pos & ok] = disp_px[~pos & ok]
+    out[pos] = np.maximum(out[pos], np.float32(1.0 / 16.0))
+    return out
 
 
 __all__ = ["MatcherParams", "StereoMatcher", "refine_subpixel", "noise_sigma", "textured", "local_mean_var"]

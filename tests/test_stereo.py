@@ -75,6 +75,13 @@ def test_refinement_keeps_holes_bounds_the_step_and_leaves_flat_images_alone():
     assert np.any(r[fin] != d[fin])
     flat = np.full_like(left, 90)
     np.testing.assert_array_equal(refine_subpixel(d, flat, flat), d)
+    # Zero disparity (infinitely far) stays zero, a small positive one never crosses to <= 0.
+    z = d.copy()
+    z[:, 200:] = 0.0
+    z[:, 180:200] = 0.05
+    rz = refine_subpixel(z, left, right)
+    assert np.all(rz[:, 200:] == 0.0)
+    assert np.all(rz[:, 180:200] > 0.0)
     empty = np.full_like(d, np.nan)
     assert np.isnan(refine_subpixel(empty, left, right)).all()
 
