@@ -67,6 +67,11 @@ class CameraConfig:
     block_size: int = setting(5, "uvc: matching window in pixels (odd)", lo=3, hi=21)
     match_scale: int = setting(1, "uvc: match at 1/N of the output size and upsample (2 is about 4x faster, "
                                   "coarser)", choices=(1, 2))
+    uniqueness_ratio: int = setting(15, "uvc: a match must beat the second best by this many per cent (lower "
+                                        "keeps more, and more wrong, matches)", lo=0, hi=100)
+    speckle_window_px: int = setting(300, "uvc: matched blobs smaller than this (pixels at 640x360, scaled with "
+                                          "the matched image area) are removed as speckle; 0 disables",
+                                     lo=0, hi=5000)
     subpixel: str = setting("lk", "uvc: sub-pixel disparity -- 'lk' refines the matcher's value on the images "
                                   "(removes the pull toward whole pixels, 4-6 % of depth at 6-10 m), 'sgbm' "
                                   "keeps OpenCV's parabola fit", choices=("lk", "sgbm"))
@@ -80,6 +85,10 @@ class CameraConfig:
                              choices=("simple", "room", "corridor", "yard", "screen"))
     sim_light_lux: float = setting(3.0, "camera.source = sim with a full world: illumination in lux",
                                    lo=0.0, hi=100000.0)
+    sim_matcher: str = setting("zed", "camera.source = sim with a full world: whose depth the simulated camera "
+                                      "gives -- 'zed' (the SDK model: SGBM with OpenCV's sub-pixel fit) or 'uvc' "
+                                      "(the companion's own matcher on the rendered pair, as camera.source = uvc "
+                                      "runs it, with this section's uvc settings)", choices=("zed", "uvc"))
     sim_pose: str = setting("patrol", "camera.source = sim with a full world: where the vehicle is -- "
                                       "'patrol' (a scripted back-and-forth) or 'telemetry' (the autopilot's "
                                       "LOCAL_POSITION_NED + ATTITUDE: the fake autopilot's flight or a real SITL)",

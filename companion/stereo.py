@@ -39,8 +39,8 @@ class MatcherParams:
     matcher: str = "sgbm"
     num_disparities: int = 64
     block_size: int = 5
-    uniqueness_ratio: int = 10
-    speckle_window_size: int = 100
+    uniqueness_ratio: int = 15            # 10 and 100 px made phantom obstacles in the dark (docs/hardware.md)
+    speckle_window_size: int = 300
     speckle_range: int = 2
     disp12_max_diff: int = 1
     min_depth_m: float = 0.3

@@ -69,7 +69,7 @@ class StereoCamera:
 
     def __init__(self, scene: Scene, resolution: str | Intrinsics = "640x360", mount: Mount | None = None,
                  sensor: SensorParams | None = None, stereo: StereoParams | None = None,
-                 name: str = "sim-zed") -> None:
+                 name: str = "sim-zed", depth_fn=None) -> None:
         self.scene = scene
         self.intrinsics = resolution if isinstance(resolution, Intrinsics) else intrinsics_for(resolution)
         self.mount = mount or Mount()
@@ -78,6 +78,8 @@ class StereoCamera:
         self.sensor = LowLightCamera(base.binned(max(1.0, NATIVE_WIDTH_PX / self.intrinsics.width)))
         self.stereo = stereo or default_stereo(self.intrinsics)
         self.name = name
+        # depth_fn(left_u8, right_u8, intrinsics) -> depth_m replaces the SDK model (e.g. uvc_depth_fn)
+        self.depth_fn = depth_fn
 
     def poses(self, state: VehicleState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(world_from_optical, left position, right position); right = left + baseline along optical x."""
@@ -97,6 +99,8 @@ class StereoCamera:
 
     def depth_from_pair(self, left_u8: np.ndarray, right_u8: np.ndarray) -> np.ndarray:
         k = self.intrinsics
+        if self.depth_fn is not None:
+            return self.depth_fn(left_u8, right_u8, k)
         return match_depth(left_u8, right_u8, k.fx, k.baseline_m, self.stereo)
 
     def capture(self, state: VehicleState, t_s: float, lux: float, rng: np.random.Generator,
@@ -109,6 +113,16 @@ class StereoCamera:
                              truth_m=truth, exposure=exposure, lux=float(lux))
 
 
+def uvc_depth_fn(camera_cfg=None):
+    """depth_fn for StereoCamera: the companion's uvc matcher with ``camera_cfg``'s settings (texture
+    test, sub-pixel refinement, SGBM parameters), as UvcSource runs it on a real side-by-side camera."""
+    from companion.config import CameraConfig
+    from companion.sources.uvc import matcher_params
+    from companion.stereo import StereoMatcher
+    matcher = StereoMatcher(matcher_params(camera_cfg or CameraConfig()))
+    return lambda left_u8, right_u8, k: matcher.depth(left_u8, right_u8, k.fx, k.baseline_m)
+
+
 def true_zed_depth(truth_m: np.ndarray, min_depth_m: float = 0.3, max_depth_m: float = 20.0) -> np.ndarray:
     """Exact depth with the ZED's range conventions applied (-inf too close, +inf too far)."""
     out = truth_m.astype(np.float32).copy()
@@ -118,4 +132,4 @@ def true_zed_depth(truth_m: np.ndarray, min_depth_m: float = 0.3, max_depth_m: f
 
 
 __all__ = ["BASELINE_M", "HD720", "VGA", "RES_640x360", "RESOLUTIONS", "intrinsics_for", "SimDepthFrame",
-           "StereoCamera", "default_stereo", "true_zed_depth"]
+           "StereoCamera", "default_stereo", "true_zed_depth", "uvc_depth_fn"]

@@ -57,10 +57,11 @@ class SimWorld:
     def __init__(self, scene: str | Scene = "room", lux: float = 3.0, resolution: str = "640x360",
                  camera_mount: Mount | None = None, lidar_mount: Mount | None = None,
                  lidar_orientation: str = "down", lidar_faults: LidarFaults | None = None, seed: int = 0,
-                 motion: Callable[[float], VehicleState] | None = None, pose: TelemetryPose | None = None):
+                 motion: Callable[[float], VehicleState] | None = None, pose: TelemetryPose | None = None,
+                 depth_fn=None):
         self.scene = get_scene(scene) if isinstance(scene, str) else scene
         self.lux = float(lux)
-        self.camera = StereoCamera(self.scene, resolution, camera_mount or Mount(x_m=0.1))
+        self.camera = StereoCamera(self.scene, resolution, camera_mount or Mount(x_m=0.1), depth_fn=depth_fn)
         self.lidar = LidarLite(self.scene, lidar_mount or Mount(z_m=0.05), lidar_orientation,
                                lidar_faults or LidarFaults(), seed + 1)
         self.motion = motion or patrol_motion(self.scene.name)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from companion.config import load_config
@@ -50,6 +51,27 @@ def test_telemetry_pose_needs_a_rendered_world():
     cfg = load_config(None, {"camera.source": "sim", "camera.sim_pose": "telemetry"})
     with pytest.raises(ConfigError, match="camera.sim_pose"):
         sources.make_world(cfg)
+
+
+def test_sim_matcher_uvc_gives_the_uvc_matchers_depth():
+    """camera.sim_matcher = uvc: the simulated camera's depth is the companion's uvc matcher run on the
+    rendered pair with the config's settings, exactly; 'zed' keeps the SDK model's (a different depth)."""
+    from companion.sources.uvc import matcher_params
+    from companion.stereo import StereoMatcher
+    depths = {}
+    for m in ("zed", "uvc"):
+        cfg = load_config(None, {"camera.source": "sim", "camera.sim_scene": "yard", "camera.sim_matcher": m,
+                                 "camera.sim_light_lux": 30.0})
+        frame = sources.make_world(cfg).capture(0.5, 0)
+        depths[m] = frame.depth_m
+        if m == "uvc":
+            k = frame.intrinsics
+            ref = StereoMatcher(matcher_params(cfg.camera)).depth(frame.left_grey, frame.right_grey, k.fx,
+                                                                  k.baseline_m)
+            np.testing.assert_array_equal(frame.depth_m, ref)
+    assert np.isfinite(depths["uvc"]).mean() > 0.2
+    both = np.isfinite(depths["zed"]) & np.isfinite(depths["uvc"])
+    assert both.mean() > 0.2 and np.any(depths["zed"][both] != depths["uvc"][both])
 
 
 def test_the_link_feeds_the_world_and_asks_for_position():

@@ -50,6 +50,7 @@ def make_world(cfg: Config):
                               "(camera.sim_scene = room, corridor, yard or screen), not 'simple'")
         from sitl.simple_world import SimpleWorld
         return SimpleWorld()
+    from sitl.camera import uvc_depth_fn
     from sitl.sources import SimWorld
     from sitl.vehicle import TelemetryPose
     r = cfg.rangefinder
@@ -58,7 +59,8 @@ def make_world(cfg: Config):
                     camera_mount=camera_mount(cfg), lidar_mount=Mount(x_m=r.mount_x_m, y_m=r.mount_y_m,
                                                                      z_m=r.mount_z_m),
                     lidar_orientation=r.orientation,
-                    pose=TelemetryPose() if cfg.camera.sim_pose == "telemetry" else None)
+                    pose=TelemetryPose() if cfg.camera.sim_pose == "telemetry" else None,
+                    depth_fn=uvc_depth_fn(cfg.camera) if cfg.camera.sim_matcher == "uvc" else None)
 
 
 def follow_autopilot(world, link, rate_hz: float = 30.0) -> None:

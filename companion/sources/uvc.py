@@ -324,10 +324,15 @@ class UvcSource:
 
 
 def matcher_params(cfg: CameraConfig) -> MatcherParams:
-    """The matcher settings the uvc source uses for ``cfg`` (the search range scaled by match_scale
-    and rounded down to a multiple of 16)."""
-    nd = cfg.num_disparities // cfg.match_scale if cfg.match_scale > 1 else cfg.num_disparities
+    """The matcher settings the uvc source uses for ``cfg``: the search range scaled by match_scale and
+    rounded down to a multiple of 16, the speckle window scaled with the matched image's area."""
+    k = cfg.match_scale
+    nd = cfg.num_disparities // k if k > 1 else cfg.num_disparities
+    w, h = output_size(cfg)
+    speckle = int(round(cfg.speckle_window_px * (w // k) * (h // k) / (640 * 360)))
     return MatcherParams(cfg.stereo_matcher, max(16, nd // 16 * 16), cfg.block_size,
+                         uniqueness_ratio=cfg.uniqueness_ratio,
+                         speckle_window_size=max(speckle, 1) if cfg.speckle_window_px > 0 else 0,
                          min_depth_m=cfg.min_depth_m, max_depth_m=cfg.max_depth_m,
                          subpixel=cfg.subpixel, texture_excess=cfg.texture_excess)
 
