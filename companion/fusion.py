@@ -39,9 +39,9 @@ whole ground, so its information is divided by an inflation learned from the fra
 (the innovation at the ground's weighted centre), and no frame counts for more than knowing the depth
 there to FRAME_FLOOR (1 %). The first fit is combined with the prior at a quarter of its weight (fast
 acquisition, low trust); a random-walk process noise is sized so that at nominal noise the filter is
-a first-order lag of ``fusion.smoothing_s``. The confidence comes from the scale's variance. A fit that jumps away from a confident estimate at the
-ground's centre by more than ``GATE`` (or four standard deviations, whichever is larger) is refused
-as a disagreement.
+a first-order lag of ``fusion.smoothing_s``. The confidence comes from the scale's variance. A fit
+that jumps away from a confident estimate at the ground's centre by more than ``GATE`` (or four
+standard deviations, whichever is larger) is refused as a disagreement.
 
 Health states (``FusionResult.state``; ``reason`` says why in words):
 - ``fused``    the laser is fresh and valid and the scale was (re)estimated on this frame;
