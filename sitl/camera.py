@@ -78,7 +78,7 @@ class StereoCamera:
         self.sensor = LowLightCamera(base.binned(max(1.0, NATIVE_WIDTH_PX / self.intrinsics.width)))
         self.stereo = stereo or default_stereo(self.intrinsics)
         self.name = name
-        # depth_fn(left_u8, right_u8, intrinsics) -> depth_m replaces the SDK model (e.g. uvc_depth_fn)
+        # depth_fn(left_u8, right_u8, intrinsics) -> depth_m replaces the SDK model (see sim_depth_fn)
         self.depth_fn = depth_fn
 
     def poses(self, state: VehicleState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -113,13 +113,15 @@ class StereoCamera:
                              truth_m=truth, exposure=exposure, lux=float(lux))
 
 
-def uvc_depth_fn(camera_cfg=None):
-    """depth_fn for StereoCamera: the companion's uvc matcher with ``camera_cfg``'s settings (texture
-    test, sub-pixel refinement, SGBM parameters), as UvcSource runs it on a real side-by-side camera."""
-    from companion.config import CameraConfig
+def sim_depth_fn(camera_cfg):
+    """The depth_fn that ``camera_cfg.sim_matcher`` names: None for 'zed' (the SDK model); for 'uvc' the
+    companion's uvc matcher with ``camera_cfg``'s settings (texture test, sub-pixel refinement, SGBM
+    parameters), as UvcSource runs it on a real side-by-side camera."""
+    if camera_cfg.sim_matcher != "uvc":
+        return None
     from companion.sources.uvc import matcher_params
     from companion.stereo import StereoMatcher
-    matcher = StereoMatcher(matcher_params(camera_cfg or CameraConfig()))
+    matcher = StereoMatcher(matcher_params(camera_cfg))
     return lambda left_u8, right_u8, k: matcher.depth(left_u8, right_u8, k.fx, k.baseline_m)
 
 
@@ -132,4 +134,4 @@ def true_zed_depth(truth_m: np.ndarray, min_depth_m: float = 0.3, max_depth_m: f
 
 
 __all__ = ["BASELINE_M", "HD720", "VGA", "RES_640x360", "RESOLUTIONS", "intrinsics_for", "SimDepthFrame",
-           "StereoCamera", "default_stereo", "true_zed_depth", "uvc_depth_fn"]
+           "StereoCamera", "default_stereo", "true_zed_depth", "sim_depth_fn"]

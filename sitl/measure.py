@@ -205,28 +205,24 @@ def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, f
     from companion.config import CameraConfig, FusionConfig, RangefinderConfig
     from companion.frame import Attitude, Mount
     from companion.fusion import ScaleFusion
-    from companion.sources.uvc import matcher_params
-    from companion.stereo import StereoMatcher
-    from .camera import StereoCamera
+    from .camera import StereoCamera, sim_depth_fn
     from .lidar import LidarFaults, LidarLite, to_range_sample
     from .scene import get_scene
     from .vehicle import VehicleState
+    if camera not in CAMERA_PATHS:
+        raise ValueError(f"camera {camera!r}: one of {', '.join(CAMERA_PATHS)}")
     scene = get_scene("yard")
-    cam = StereoCamera(scene, resolution, mount=Mount(pitch_deg=-15.0, x_m=0.1))
+    cam = StereoCamera(scene, resolution, mount=Mount(pitch_deg=-15.0, x_m=0.1),
+                       depth_fn=sim_depth_fn(CameraConfig(sim_matcher=camera)))
     laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults or LidarFaults(), seed=seed + 1)
     rng = np.random.default_rng(seed)
     fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
-    if camera not in CAMERA_PATHS:
-        raise ValueError(f"camera {camera!r}: one of {', '.join(CAMERA_PATHS)}")
-    uvc = StereoMatcher(matcher_params(CameraConfig())) if camera == "uvc" else None
     for i in range(frames):
         t = i / fps
         state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
                              math.radians(3.0 * math.sin(t)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t)))
         frame = cam.capture(state, t, lux, rng, seq=i)
-        k = frame.intrinsics
-        depth = (frame.depth_m.copy() if uvc is None else
-                 uvc.depth(frame.left_grey, frame.right_grey, k.fx, k.baseline_m))
+        depth = frame.depth_m.copy()
         fin = np.isfinite(depth)
         depth[fin] = scale * depth[fin] + offset_m
         res = fusion.update(frame.with_depth(depth), to_range_sample(laser.measure(state, t)),

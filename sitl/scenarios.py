@@ -35,7 +35,7 @@ from companion.config import Config
 from companion.errors import ConfigError
 from companion.frame import Attitude, Mount
 
-from .camera import StereoCamera, uvc_depth_fn
+from .camera import StereoCamera, sim_depth_fn
 from .lidar import LidarFaults, LidarLite, to_range_sample
 from .scene import Box, Plane, Scene, get_scene
 from .vehicle import VehicleModel, VehicleState
@@ -197,7 +197,7 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
     c = cfg.camera
     cam = StereoCamera(scene, resolution, Mount(c.mount_yaw_deg, c.mount_pitch_deg, c.mount_roll_deg,
                                                 c.mount_x_m, c.mount_y_m, c.mount_z_m),
-                       depth_fn=uvc_depth_fn(c) if c.sim_matcher == "uvc" else None)
+                       depth_fn=sim_depth_fn(c))
     r = cfg.rangefinder
     laser_out = tuple((T0_S + a, T0_S + b) for a, b in sc.laser_out)
     lidar = LidarLite(scene, Mount(x_m=r.mount_x_m, y_m=r.mount_y_m, z_m=r.mount_z_m), r.orientation,

@@ -50,7 +50,7 @@ def make_world(cfg: Config):
                               "(camera.sim_scene = room, corridor, yard or screen), not 'simple'")
         from sitl.simple_world import SimpleWorld
         return SimpleWorld()
-    from sitl.camera import uvc_depth_fn
+    from sitl.camera import sim_depth_fn
     from sitl.sources import SimWorld
     from sitl.vehicle import TelemetryPose
     r = cfg.rangefinder
@@ -60,7 +60,7 @@ def make_world(cfg: Config):
                                                                      z_m=r.mount_z_m),
                     lidar_orientation=r.orientation,
                     pose=TelemetryPose() if cfg.camera.sim_pose == "telemetry" else None,
-                    depth_fn=uvc_depth_fn(cfg.camera) if cfg.camera.sim_matcher == "uvc" else None)
+                    depth_fn=sim_depth_fn(cfg.camera))
 
 
 def follow_autopilot(world, link, rate_hz: float = 30.0) -> None:
