@@ -125,6 +125,12 @@ def _confidence(var_scale: float) -> float:
     return float(min(1.0, max(0.0, 1.0 - math.sqrt(max(var_scale, 0.0)) / CONF_SIGMA)))
 
 
+def _frame_divisor(raw: "_Raw", inflation: float) -> float:
+    """What a fit's information is divided by: the learned inflation, or more where that would make the
+    frame's depth at the ground's centre better known than FRAME_FLOOR."""
+    return max(inflation, (FRAME_FLOOR * raw.ref_pred_m) ** 2 / max(raw.ref_var_m2, 1e-12))
+
+
 def laser_hit_camera(range_m: float, laser_pos_b: np.ndarray, mount: Mount) -> np.ndarray:
     """Where a downward beam of ``range_m`` ends, in the camera frame (metres)."""
     hit_b = laser_pos_b + range_m * np.array([0.0, 0.0, 1.0])
@@ -489,8 +495,8 @@ class ScaleFusion:
         sw, swz, swzz = float(np.sum(wn)), float(np.sum(wn * zp)), float(np.sum(wn * zp * zp))
         info = np.array([[swzz, swz], [swz, sw]])
         info_vec = np.array([float(np.sum(wn * zp * zm)), float(np.sum(wn * zm))])
-        return _Raw(scale, offset, inl, s_n, info, info_vec,
-                    swz / sw, info_vec[1] / sw, 1.0 / sw), full
+        return _Raw(scale, offset, inl, s_n, info=info, info_vec=info_vec, ref_pred_m=swz / sw,
+                    ref_meas_m=info_vec[1] / sw, ref_var_m2=1.0 / sw), full
 
     def _fit_forward(self, depth: np.ndarray, mount: Mount, intr: Intrinsics, range_m: float) -> _Raw | None:
         hit_b = self.laser_pos_b + range_m * np.array([1.0, 0.0, 0.0])
@@ -518,8 +524,8 @@ class ScaleFusion:
         z = float(x_c[2])
         var_m = max(1.4826 * spread * z_meas, 0.002 * z_meas) ** 2 / vals.size
         info = np.array([[z * z / var_m, 0.0], [0.0, 0.0]])
-        return _Raw(z_meas / z, 0.0, int(vals.size), spread, info,
-                    np.array([z * z_meas / var_m, 0.0]), z, z_meas, var_m)
+        return _Raw(z_meas / z, 0.0, int(vals.size), info=info, info_vec=np.array([z * z_meas / var_m, 0.0]),
+                    ref_pred_m=z, ref_meas_m=z_meas, ref_var_m2=var_m)
 
     # --- filter and health ------------------------------------------------------------------
     def _advance(self, raw: _Raw | None, problem: str | None, now_s: float) -> tuple[str, str]:
@@ -539,7 +545,7 @@ class ScaleFusion:
             # confirmed value. Where the ground cannot separate scale from offset, the prior holds the
             # offset near 0 instead of letting it run off with the scale.
             prior = np.diag([PRIOR_SIGMA_SCALE ** -2, PRIOR_SIGMA_OFFSET_M ** -2])
-            w = 0.25 / max(INFLATION_0, (FRAME_FLOOR * raw.ref_pred_m) ** 2 / max(raw.ref_var_m2, 1e-12))
+            w = 0.25 / _frame_divisor(raw, INFLATION_0)
             info = prior + w * raw.info
             x = np.linalg.solve(info, prior @ np.array([1.0, 0.0]) + w * raw.info_vec)
             cov = np.linalg.inv(info)
@@ -565,10 +571,9 @@ class ScaleFusion:
         # The frames' own scatter says what a fit is worth (low light: far less than its pixel count),
         # and no frame is worth more than FRAME_FLOOR at the ground's centre, however many pixels it has.
         beta = 1.0 - math.exp(-dt / SPREAD_TIME_S) if dt > 0 else 0.0
-        ref_var = max(raw.ref_var_m2, 1e-12)
-        observed = max(0.0, innov * innov - var_pred) / ref_var
+        observed = max(0.0, innov * innov - var_pred) / max(raw.ref_var_m2, 1e-12)
         est.inflation = max(1.0, est.inflation + beta * (observed - est.inflation))
-        factor = max(est.inflation, (FRAME_FLOOR * raw.ref_pred_m) ** 2 / ref_var)
+        factor = _frame_divisor(raw, est.inflation)
         p_inv = np.linalg.inv(p)
         info = p_inv + raw.info / factor
         est.cov = np.linalg.inv(info)
