@@ -4,6 +4,7 @@
     python -m sitl.measure zed        # statistics of the real ZED 2i sample vs simulated depth
     python -m sitl.measure wall       # approach-wall stopping distances at 0.3, 3, 30 lux
     python -m sitl.measure fusion     # laser-scale fusion vs a camera scaled 10-20 % wrong (docs/hardware.md)
+    python -m sitl.measure floor      # what any ground-referenced scale correction inherits from the camera
     python -m sitl.measure all --json OUT
 
 ``depth_stats`` is the yardstick for the comparison: hole fraction, the left band the matcher
@@ -191,6 +192,23 @@ def depth_ratio(depth_m: np.ndarray, truth_m: np.ndarray) -> float:
 CAMERA_PATHS = ("zed", "uvc")
 
 
+def yard_flight_state(t_s: float):
+    """The fusion measurements' flight over the yard toward its wall: 1.5 m/s forward, climbing 0.2 m/s
+    from 1.8 m, wobbling +-3 deg in roll and +-2 deg in pitch about -4 deg."""
+    from .vehicle import VehicleState
+    return VehicleState(t_s, (1.5 * t_s, 0.0, -(1.8 + 0.2 * t_s)), (1.5, 0.0, -0.2),
+                        math.radians(3.0 * math.sin(t_s)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t_s)))
+
+
+def _yard_camera(scene, resolution: str, camera: str):
+    """The simulated ZED of the fusion measurements (pitched 15 deg down), depth from ``camera``'s path."""
+    from companion.config import CameraConfig
+    from companion.frame import Mount
+    from .camera import StereoCamera, sim_depth_fn
+    return StereoCamera(scene, resolution, mount=Mount(pitch_deg=-15.0, x_m=0.1),
+                        depth_fn=sim_depth_fn(CameraConfig(sim_matcher=camera)))
+
+
 def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
                   resolution: str = "640x360", seed: int = 0, faults=None, camera: str = "zed"):
     """Fly over the yard toward its wall (1.5 m/s, climbing 0.2 m/s, wobbling) with the simulated
@@ -205,22 +223,18 @@ def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, f
     from companion.config import CameraConfig, FusionConfig, RangefinderConfig
     from companion.frame import Attitude, Mount
     from companion.fusion import ScaleFusion
-    from .camera import StereoCamera, sim_depth_fn
     from .lidar import LidarFaults, LidarLite, to_range_sample
     from .scene import get_scene
-    from .vehicle import VehicleState
     if camera not in CAMERA_PATHS:
         raise ValueError(f"camera {camera!r}: one of {', '.join(CAMERA_PATHS)}")
     scene = get_scene("yard")
-    cam = StereoCamera(scene, resolution, mount=Mount(pitch_deg=-15.0, x_m=0.1),
-                       depth_fn=sim_depth_fn(CameraConfig(sim_matcher=camera)))
+    cam = _yard_camera(scene, resolution, camera)
     laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults or LidarFaults(), seed=seed + 1)
     rng = np.random.default_rng(seed)
     fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
     for i in range(frames):
         t = i / fps
-        state = VehicleState(t, (1.5 * t, 0.0, -(1.8 + 0.2 * t)), (1.5, 0.0, -0.2),
-                             math.radians(3.0 * math.sin(t)), math.radians(-4.0 + 2.0 * math.sin(2.0 * t)))
+        state = yard_flight_state(t)
         frame = cam.capture(state, t, lux, rng, seq=i)
         depth = frame.depth_m.copy()
         fin = np.isfinite(depth)
@@ -260,13 +274,76 @@ def measure_fusion(lux_levels=(300.0, 3.0), frames: int = 60, cameras=CAMERA_PAT
     return rows
 
 
+def true_ground(cam, state, truth_m: np.ndarray, tol_m: float = 0.02) -> np.ndarray:
+    """bool HxW: the pixels of ``cam`` at ``state`` whose exact depth lands on the level ground (world
+    height within ``tol_m`` of 0, NED z = 0)."""
+    k = cam.intrinsics
+    u, v = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
+    rot, pos, _ = cam.poses(state)
+    down = (rot[2, 0] * (u - k.cx) / k.fx + rot[2, 1] * (v - k.cy) / k.fy + rot[2, 2])   # world z per unit Z
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(truth_m) & (np.abs(pos[2] + down * truth_m) < tol_m)
+
+
+def fusion_floor(lux: float, camera: str = "uvc", frames: int = 60, fps: float = 15.0,
+                 resolution: str = "640x360", seed: int = 0) -> dict:
+    """What any correction that takes its scale from the ground inherits from the camera itself.
+
+    The fusion flight with no scale error (the same rendered pairs and noise as ``fusion_flight``). Per
+    frame, the pixels that truly see the ground (from the exact depth and pose: world height within
+    2 cm of 0) inside the fusion's near field (out to max(6 m, 3 x the nearest)) give the camera's
+    ratio there, median(measured / true depth); the target's error is median(measured / true) over
+    every pixel within 10 m. Three corrections are scored with that error: none (the camera's own,
+    as the scale is right), an oracle that applies each frame's exact ground ratio, and one that
+    applies the mean of the last 2 s of them (a perfect fit behind a 2-s filter). No fusion code is
+    involved: this bounds what a ground-referenced fusion could do on this camera."""
+    from .scene import get_scene
+    scene = get_scene("yard")
+    cam = _yard_camera(scene, resolution, camera)
+    rng = np.random.default_rng(seed)
+    image, ground = [], []
+    for i in range(frames):
+        t = i / fps
+        state = yard_flight_state(t)
+        frame = cam.capture(state, t, lux, rng, seq=i)
+        truth = frame.truth_m.astype(np.float64)
+        on_ground = true_ground(cam, state, truth)
+        near_m = max(6.0, 3.0 * float(np.min(truth[on_ground]))) if on_ground.any() else 0.0
+        ok = on_ground & (truth <= near_m) & np.isfinite(frame.depth_m) & (frame.depth_m > 0)
+        image.append(depth_ratio(frame.depth_m, frame.truth_m))
+        ground.append(float(np.median(frame.depth_m[ok] / truth[ok])) if np.count_nonzero(ok) >= 20 else math.nan)
+    image_r, ground_r = np.array(image), np.array(ground)
+    window = int(round(2.0 * fps))
+    smoothed = np.array([np.nanmean(ground_r[max(0, i - window + 1):i + 1]) if np.isfinite(
+        ground_r[max(0, i - window + 1):i + 1]).any() else math.nan for i in range(frames)])
+    late = np.arange(frames) >= window
+
+    def summary(err):
+        return {"mean_pct": round(float(np.nanmean(err)), 2),
+                "max_after_2s_pct": round(float(np.nanmax(err[late])), 2) if late.any() else None}
+    return {"camera": camera, "lux": lux, "frames": frames,
+            "ground_frames": int(np.count_nonzero(np.isfinite(ground_r))),
+            "no_correction": summary(np.abs(image_r - 1.0) * 100.0),
+            "frame_oracle": summary(np.abs(image_r / ground_r - 1.0) * 100.0),
+            "oracle_2s_mean": summary(np.abs(image_r / smoothed - 1.0) * 100.0)}
+
+
+def measure_floor(lux_levels=(300.0, 3.0), frames: int = 60, cameras=CAMERA_PATHS) -> list[dict]:
+    rows = []
+    for camera in cameras:
+        for lux in lux_levels:
+            rows.append(fusion_floor(lux, camera, frames))
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl.measure")
-    ap.add_argument("what", choices=("fps", "zed", "wall", "fusion", "all"))
+    ap.add_argument("what", choices=("fps", "zed", "wall", "fusion", "floor", "all"))
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--autopilot", default="ardupilot", choices=("ardupilot", "px4"))
     ap.add_argument("--camera", action="append", choices=CAMERA_PATHS,
-                    help="fusion: camera path(s) to measure (default: both)")
+                    help="fusion, floor: camera path(s) to measure (default: both)")
     a = ap.parse_args(argv)
     res: dict = {}
     if a.what in ("fps", "all"):
@@ -277,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         res["wall"] = measure_wall(autopilot=a.autopilot)
     if a.what in ("fusion", "all"):
         res["fusion"] = measure_fusion(cameras=tuple(a.camera or CAMERA_PATHS))
+    if a.what in ("floor", "all"):
+        res["floor"] = measure_floor(cameras=tuple(a.camera or CAMERA_PATHS))
     text = json.dumps(res, indent=1)
     print(text)
     if a.json:

@@ -53,3 +53,32 @@ def test_laser_faults_never_make_it_worse_than_unfused():
     assert "fused" in states and states <= {"fused", "holding", "disagree", "unfused"}
     for res, cam, truth in results:
         assert abs(ratio(res.frame.depth_m, truth) - 1.0) <= abs(ratio(cam, truth) - 1.0) + 0.005
+
+
+def test_the_camera_floor_measurement_scores_the_true_ground():
+    """`python -m sitl.measure floor` (docs/hardware.md): with the scale right, the ground pixels found
+    from the exact depth and pose agree with the whole image in good light, so an oracle correction
+    from them stays within a per cent; every frame of the flight sees ground."""
+    from sitl.measure import fusion_floor
+    r = fusion_floor(300.0, "zed", frames=6, resolution="320x180")
+    assert r["ground_frames"] == 6
+    assert r["no_correction"]["mean_pct"] < 1.5 and r["frame_oracle"]["mean_pct"] < 1.0
+    assert r["oracle_2s_mean"]["max_after_2s_pct"] is None      # 6 frames: nothing after 2 s
+
+
+def test_true_ground_is_the_ground_and_not_the_wall():
+    from sitl.measure import _yard_camera, true_ground, yard_flight_state
+    from sitl.scene import get_scene
+    cam = _yard_camera(get_scene("yard"), "320x180", "zed")
+    state = yard_flight_state(2.0)
+    truth, _, _, _ = cam.render(state)
+    g = true_ground(cam, state, truth)
+    assert g[-g.shape[0] // 4:].mean() > 0.95              # the bottom of a camera pitched down: ground
+    # World x of every pixel: the brick wall stands at x = 12 m; none of it is ground.
+    k = cam.intrinsics
+    u, v = np.meshgrid(np.arange(k.width), np.arange(k.height))
+    rot, pos, _ = cam.poses(state)
+    world = [pos[i] + (rot[i, 0] * (u - k.cx) / k.fx + rot[i, 1] * (v - k.cy) / k.fy + rot[i, 2]) * truth
+             for i in (0, 2)]
+    wall = np.isfinite(truth) & (np.abs(world[0] - 12.0) < 0.05) & (world[1] < -0.05)   # above its foot
+    assert wall.sum() > 500 and not (g & wall).any()
