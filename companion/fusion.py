@@ -14,7 +14,8 @@ ray points at the ground has a predicted depth ``Z_pred = d / (n . ray)``. Pixel
 the ground have ``Z_measured ~ scale * Z_pred + offset``; obstacles on the floor and walls are always
 *closer* than the ground behind them, holes are NaN. The estimator finds the dominant mode of
 ``Z_measured / Z_pred`` (a histogram in log space), then fits the scale by iteratively reweighted
-least squares with Tukey weights around it.
+least squares with Tukey weights around it, on the pixels within the same ratio window around that
+mode: the fit is then the same whatever scale error it corrects.
 
 Slopes and attitude errors: a pure scale error leaves the *normal* of the camera's measured ground
 unchanged, so the normal is re-fitted from the inlier pixels (in inverse depth, where a plane is
@@ -158,6 +159,11 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
         g_m = np.nanmedian(np.stack([padded[:, :-2], padded[:, 1:-1], padded[:, 2:]]), axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         flat[k:-k] = np.isfinite(g_m) & np.isfinite(g_p) & (np.abs(g_p) > 0.02) & (g_m / g_p < 0.5)
+    # The first and last k rows have no centred window: they take the verdict of the nearest full one.
+    # Left untested they counted as ground, and a wall ahead whose base fills the bottom rows (a low
+    # image, or a wall close ahead) was fitted as ground read short: the correction then put it farther.
+    flat[:k] = flat[k]
+    flat[-k:] = flat[-k - 1]
     return flat
 
 
@@ -443,19 +449,25 @@ class ScaleFusion:
         band = math.log(1.0 + self.cfg.max_scale_error) + 0.05
         with np.errstate(divide="ignore", invalid="ignore"):
             lr_all = np.log(zm_all / zp_all)
-        ok &= np.abs(lr_all) <= band
+        adm = ok & (np.abs(lr_all) <= band)
+        if np.count_nonzero(adm) < MIN_GROUND_PX:
+            return None
+        # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
+        # Stereo noise grows with Z^2: weight far pixels down (sigma ~ Z^2, floored at 1 m).
+        bins = np.arange(-band, band + 0.005, 0.005)
+        hist, edges = np.histogram(lr_all[adm], bins=bins, weights=1.0 / np.maximum(zp_all[adm], 1.0) ** 2)
+        hist = np.convolve(hist, np.ones(5) / 5.0, mode="same")
+        k = int(np.argmax(hist))
+        l_mode = 0.5 * (edges[k] + edges[k + 1])
+        scale = math.exp(l_mode)
+        # The candidates: the same window around the mode whatever the scale. Centred on 1 it cut the
+        # far tail of a camera reading 20 % long (ratios above 1.42 / 1.2 = 1.19) and kept it at 1.0.
+        ok &= np.abs(lr_all - l_mode) <= band
         idx = np.flatnonzero(ok)
         if idx.size < MIN_GROUND_PX:
             return None
-        zm, zp, lr = zm_all[idx], zp_all[idx], lr_all[idx]
-        # Stereo noise grows with Z^2: weight far pixels down (sigma ~ Z^2, floored at 1 m).
+        zm, zp = zm_all[idx], zp_all[idx]
         sig = np.maximum(zp, 1.0) ** 2
-        # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
-        bins = np.arange(-band, band + 0.005, 0.005)
-        hist, edges = np.histogram(lr, bins=bins, weights=1.0 / sig)
-        hist = np.convolve(hist, np.ones(5) / 5.0, mode="same")
-        k = int(np.argmax(hist))
-        scale = math.exp(0.5 * (edges[k] + edges[k + 1]))
         offset = self._est.offset_m if self._est is not None else 0.0
         spread_px = (np.percentile(zp, 90) - np.percentile(zp, 10)) / max(np.median(zp), 1e-6)
         fit_offset = allow_offset and spread_px >= OFFSET_MIN_SPREAD

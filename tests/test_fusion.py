@@ -304,6 +304,59 @@ def test_a_near_wall_does_not_pull_the_scale(scale):
     assert a[inner & wall & (floor_only < 20)].mean() > 0.8 and a[floor].mean() < 0.02
 
 
+@pytest.mark.parametrize("scale", [1.2, 0.8])
+def test_the_estimate_does_not_depend_on_the_scale_it_corrects(scale):
+    """One camera frame, reported as it is and multiplied by ``scale``: the same pixels, noise and
+    mismatches, so the fit must come out ``scale`` times larger and the corrected depth the same. The
+    dark matcher's far tail (a tenth of the pixels 20-40 % long) is what tells: a candidate window
+    centred on scale 1 kept that tail for one camera and cut it for the other (3 lux: 1-3 % apart)."""
+    world = World(12.0, [])
+    rcfg = RangefinderConfig()
+    mount = Mount(pitch_deg=-10.0, x_m=0.1)
+    alt, roll, pitch = 1.8, 0.0, math.radians(-4.0)
+    z = true_depth(world, HALF, mount, alt, roll, pitch)
+    rng = np.random.default_rng(11)
+    cam = camera_depth(z, 1.0, 0.0, rng, sigma_d_px=0.3, intr=HALF)
+    tail = np.isfinite(cam) & (rng.random(cam.shape) < 0.1)
+    cam[tail] *= rng.uniform(1.2, 1.4, size=int(tail.sum())).astype(np.float32)
+    r = laser_range_m(world, rcfg, alt, roll, pitch)
+    out = []
+    for k in (1.0, scale):
+        fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
+        res = fusion.update(DepthFrame(0.0, (cam * np.float32(k)).astype(np.float32), HALF, mount, "test", 0),
+                            RangeSample(0.0, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                            Attitude(0.0, roll, pitch), 0.01)
+        assert res.state == "fused"
+        out.append(res)
+    assert out[1].raw_scale / out[0].raw_scale == pytest.approx(scale, rel=2e-3)
+    ok = np.isfinite(out[0].frame.depth_m) & np.isfinite(out[1].frame.depth_m) & (z < 10.0)
+    assert np.median(np.abs(out[1].frame.depth_m[ok] / out[0].frame.depth_m[ok] - 1.0)) < 2e-3
+
+
+def test_a_wall_close_ahead_is_not_fitted_as_ground_in_the_bottom_rows():
+    """A level camera 1 m up, a wall 1.5 m ahead: only the bottom rows see the floor, the rest is wall.
+    The flatness test's centred window does not reach the last rows; left untested they were taken for
+    ground read short, and the correction put the wall 0.3-0.5 m farther (tests/data/run-short)."""
+    intr = INTR.scaled(96, 54)
+    world = World(1.5, [])
+    rcfg = RangefinderConfig()
+    mount = Mount()
+    alt, roll, pitch = 1.0, 0.0, 0.05
+    z = true_depth(world, intr, mount, alt, roll, pitch)
+    cam = camera_depth(z, 1.0, 0.0, np.random.default_rng(5), intr=intr)
+    r = laser_range_m(world, rcfg, alt, roll, pitch)
+    fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
+    for i in range(10):
+        res = fusion.update(DepthFrame(0.05 * i, cam, intr, mount, "test", i),
+                            RangeSample(0.05 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                            Attitude(0.05 * i, roll, pitch), 0.05 * i + 0.01)
+        wall = np.isfinite(z) & (z < 1.49)
+        if res.state in ("fused", "holding"):
+            assert abs(res.scale - 1.0) < 0.05, (i, res.scale, res.offset_m)
+        # Whatever the state, the wall is never reported farther than the camera sees it.
+        assert np.nanmedian(res.frame.depth_m[wall] / cam[wall]) < 1.03, i
+
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)
