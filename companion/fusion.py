@@ -96,6 +96,10 @@ MIN_TILT_UPDATE_DEG = 0.75  # smaller turns of the ground normal are not applied
 MIN_TILT_INLIERS_FRAC = 0.2 # ... and only with at least this fraction of FIT_SAMPLES as ground inliers
 FLATNESS_SPAN_PX = 12       # ground-vs-wall test: log-depth change over +-this many image rows
 REFINE_TILT_DEG = 0.1       # once on a slope, the normal is refined while it still turns by this
+MAX_FRAME_SCATTER = 0.05   # frames' ground depth scattering more than this (RMS, relative, over
+                            # SPREAD_TIME_S) is no calibration: measured 1.1-1.4 % at 3-300 lux, 10-20 %
+                            # at 1 lux and below, where the ground read 8-10 % short and the correction
+                            # would have put every obstacle that much farther
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
 
@@ -275,6 +279,7 @@ class ScaleFusion:
         self._est: _Estimate | None = None
         self._last_t_s: float | None = None
         self._ranges: deque[RangeSample] = deque(maxlen=RANGE_HISTORY)
+        self._scatter2 = FRAME_FLOOR ** 2     # frame-to-frame relative scatter at the ground's centre, squared
         self._rays_key = None
         self._rays: tuple[np.ndarray, np.ndarray] | None = None
         self.counts = {s: 0 for s in STATES}
@@ -282,6 +287,7 @@ class ScaleFusion:
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
+        self._scatter2 = FRAME_FLOOR ** 2
         self._ranges.clear()
 
     # --- public -----------------------------------------------------------------------------
@@ -327,6 +333,11 @@ class ScaleFusion:
 
         state, reason = self._advance(raw, problem, now_s)
         est = self._applied(now_s)
+        scatter = math.sqrt(self._scatter2)
+        if est is not None and scatter > MAX_FRAME_SCATTER:
+            est, state = None, "unfused"
+            reason = (f"camera's ground too noisy to calibrate against: frames scatter by {100 * scatter:.0f} % "
+                      f"(limit {100 * MAX_FRAME_SCATTER:.0f} %)")
         mask = no_ground
         if z_pred_full is not None:
             mask = self._ground_mask(depth, z_pred_full, est)
@@ -576,13 +587,17 @@ class ScaleFusion:
         innov = raw.ref_meas_m - pred
         var_pred = float(c_ref @ p @ c_ref)
         var_meas = est.inflation * raw.ref_var_m2
+        # How much the frames disagree with each other, refused jumps included (clipped, so that one
+        # wild frame alone does not stop the fusion): in the dark the "ground" is mismatches.
+        beta = 1.0 - math.exp(-dt / SPREAD_TIME_S) if dt > 0 else 0.0
+        rel = min(abs(innov) / max(pred, 1e-6), 2.0 * MAX_FRAME_SCATTER)
+        self._scatter2 += beta * (rel * rel - self._scatter2)
         gate = max(GATE, 4.0 * math.sqrt(var_pred + var_meas) / max(pred, 1e-6))
         if est.confidence >= CONFIDENT and abs(innov) > gate * pred:
             return "disagree", (f"scale jumped from {est.scale:.3f} to "
                                 f"{est.scale * raw.ref_meas_m / max(pred, 1e-6):.3f}")
         # The frames' own scatter says what a fit is worth (low light: far less than its pixel count),
         # and no frame is worth more than FRAME_FLOOR at the ground's centre, however many pixels it has.
-        beta = 1.0 - math.exp(-dt / SPREAD_TIME_S) if dt > 0 else 0.0
         observed = max(0.0, innov * innov - var_pred) / max(raw.ref_var_m2, 1e-12)
         est.inflation = max(1.0, est.inflation + beta * (observed - est.inflation))
         factor = _frame_divisor(raw, est.inflation)

@@ -411,6 +411,31 @@ def test_wild_laser_is_a_disagreement_not_a_correction():
     assert jump.state == "disagree" and jump.scale == pytest.approx(good.scale)
 
 
+def test_a_ground_that_scatters_from_frame_to_frame_is_not_calibrated_against():
+    """Below about 1 lux the camera's "ground" is mostly mismatches: frame to frame it scatters by
+    10-20 % (1 % in good light) and read 8-10 % short, so a correction would have put every obstacle
+    that much farther. Frames whose ground jumps by +-12 % are refused as a calibration (unfused, said
+    why); the same frames with a steady ground are fused."""
+    mount = Mount(pitch_deg=-10.0)
+    rcfg = RangefinderConfig()
+    z = true_depth(World(1e6, []), HALF, mount, 2.0, 0.0, 0.0)
+    r_cm = int(round(laser_range_m(World(1e6, []), rcfg, 2.0, 0.0, 0.0) * 100))
+    rng = np.random.default_rng(9)
+    for jitter, expect in ((0.12, "unfused"), (0.005, "fused")):
+        fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
+        states = []
+        for i in range(45):
+            t = i / 15
+            cam = camera_depth(z, 0.9 * (1.0 + jitter * rng.standard_normal()), 0.0, rng, intr=HALF)
+            res = fusion.update(DepthFrame(t, cam, HALF, mount, "test", i), RangeSample(t, r_cm, 5, 4000),
+                                Attitude(t, 0.0, 0.0), t + 0.01)
+            states.append(res.state)
+            if i >= 30 and expect == "unfused":
+                assert res.state == "unfused" and res.scale == 1.0 and "too noisy" in res.reason
+                assert np.array_equal(res.frame.depth_m, cam, equal_nan=True)
+        assert states[-1] == expect, states
+
+
 def test_disabled_passes_through():
     fusion = ScaleFusion(FusionConfig(enabled=False), RangefinderConfig(), CameraConfig())
     frame = DepthFrame(0.0, np.ones((45, 80), np.float32), SMALL)
