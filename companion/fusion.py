@@ -50,8 +50,9 @@ Health states (``FusionResult.state``; ``reason`` says why in words):
                estimate is applied while it is younger than ``fusion.hold_s``, confidence decaying;
 - ``disagree`` the laser and the camera disagree wildly (scale beyond ``fusion.max_scale_error`` or a
                jump past the gate): the held estimate is used while young, else nothing;
-- ``unfused``  no usable estimate (never had one, hold expired, fusion disabled): depth passes through
-               unchanged with scale 1.
+- ``unfused``  no usable estimate (never had one, hold expired, fusion disabled), or the ground
+               scatters from frame to frame by more than MAX_FRAME_SCATTER (in the dark it is
+               mismatches, and reads short): depth passes through unchanged with scale 1.
 
 Coordinates follow companion/frame.py: camera x right, y down, z forward; body FRD; mount yaw, pitch,
 roll applied in that order; vehicle attitude aerospace roll/pitch (yaw is irrelevant to a level plane).
@@ -472,7 +473,7 @@ class ScaleFusion:
         l_mode = 0.5 * (edges[k] + edges[k + 1])
         scale = math.exp(l_mode)
         # The candidates: the same window around the mode whatever the scale. Centred on 1 it cut the
-        # far tail of a camera reading 20 % long (ratios above 1.42 / 1.2 = 1.19) and kept it at 1.0.
+        # far tail of a camera reading 20 % long (ratios above 1.42 / 1.2 = 1.18) and kept it at 1.0.
         ok &= np.abs(lr_all - l_mode) <= band
         idx = np.flatnonzero(ok)
         if idx.size < MIN_GROUND_PX:
