@@ -281,6 +281,7 @@ class ScaleFusion:
         self._last_t_s: float | None = None
         self._ranges: deque[RangeSample] = deque(maxlen=RANGE_HISTORY)
         self._scatter2 = FRAME_FLOOR ** 2     # frame-to-frame relative scatter at the ground's centre, squared
+        self._too_noisy = False               # the scatter gate is closed (hysteresis)
         self._rays_key = None
         self._rays: tuple[np.ndarray, np.ndarray] | None = None
         self.counts = {s: 0 for s in STATES}
@@ -289,6 +290,7 @@ class ScaleFusion:
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
         self._scatter2 = FRAME_FLOOR ** 2
+        self._too_noisy = False
         self._ranges.clear()
 
     # --- public -----------------------------------------------------------------------------
@@ -335,7 +337,11 @@ class ScaleFusion:
         state, reason = self._advance(raw, problem, now_s)
         est = self._applied(now_s)
         scatter = math.sqrt(self._scatter2)
-        if est is not None and scatter > MAX_FRAME_SCATTER:
+        # Hysteresis: once refused, the ground must settle to half the limit before it is trusted again.
+        # Hovering near a wall at 3 lux its base gave consistent fits 10-30 % short that dipped just
+        # under the limit and were applied (the SITL yard demo's last frame, scale 0.89).
+        self._too_noisy = scatter > (0.5 if self._too_noisy else 1.0) * MAX_FRAME_SCATTER
+        if est is not None and self._too_noisy:
             est, state = None, "unfused"
             reason = (f"camera's ground too noisy to calibrate against: frames scatter by {100 * scatter:.0f} % "
                       f"(limit {100 * MAX_FRAME_SCATTER:.0f} %)")
