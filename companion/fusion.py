@@ -470,10 +470,11 @@ class ScaleFusion:
         adm = ok & (np.abs(lr_all) <= band)
         if np.count_nonzero(adm) < MIN_GROUND_PX:
             return None
-        # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
         # Stereo noise grows with Z^2: weight far pixels down (sigma ~ Z^2, floored at 1 m).
+        sig_all = np.maximum(zp_all, 1.0) ** 2
+        # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
         bins = np.arange(-band, band + 0.005, 0.005)
-        hist, edges = np.histogram(lr_all[adm], bins=bins, weights=1.0 / np.maximum(zp_all[adm], 1.0) ** 2)
+        hist, edges = np.histogram(lr_all[adm], bins=bins, weights=1.0 / sig_all[adm])
         hist = np.convolve(hist, np.ones(5) / 5.0, mode="same")
         k = int(np.argmax(hist))
         l_mode = 0.5 * (edges[k] + edges[k + 1])
@@ -484,8 +485,7 @@ class ScaleFusion:
         idx = np.flatnonzero(ok)
         if idx.size < MIN_GROUND_PX:
             return None
-        zm, zp = zm_all[idx], zp_all[idx]
-        sig = np.maximum(zp, 1.0) ** 2
+        zm, zp, sig = zm_all[idx], zp_all[idx], sig_all[idx]
         offset = self._est.offset_m if self._est is not None else 0.0
         spread_px = (np.percentile(zp, 90) - np.percentile(zp, 10)) / max(np.median(zp), 1e-6)
         fit_offset = allow_offset and spread_px >= OFFSET_MIN_SPREAD

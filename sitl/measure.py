@@ -297,6 +297,7 @@ def fusion_floor(lux: float, camera: str = "uvc", frames: int = 60, fps: float =
     as the scale is right), an oracle that applies each frame's exact ground ratio, and one that
     applies the mean of the last 2 s of them (a perfect fit behind a 2-s filter). No fusion code is
     involved: this bounds what a ground-referenced fusion could do on this camera."""
+    from companion.fusion import NEAR_FIELD_FACTOR, NEAR_FIELD_MIN_M
     from .scene import get_scene
     scene = get_scene("yard")
     cam = _yard_camera(scene, resolution, camera)
@@ -308,14 +309,17 @@ def fusion_floor(lux: float, camera: str = "uvc", frames: int = 60, fps: float =
         frame = cam.capture(state, t, lux, rng, seq=i)
         truth = frame.truth_m.astype(np.float64)
         on_ground = true_ground(cam, state, truth)
-        near_m = max(6.0, 3.0 * float(np.min(truth[on_ground]))) if on_ground.any() else 0.0
+        near_m = max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(truth[on_ground]))) if on_ground.any() else 0.0
         ok = on_ground & (truth <= near_m) & np.isfinite(frame.depth_m) & (frame.depth_m > 0)
         image.append(depth_ratio(frame.depth_m, frame.truth_m))
         ground.append(float(np.median(frame.depth_m[ok] / truth[ok])) if np.count_nonzero(ok) >= 20 else math.nan)
     image_r, ground_r = np.array(image), np.array(ground)
     window = int(round(2.0 * fps))
-    smoothed = np.array([np.nanmean(ground_r[max(0, i - window + 1):i + 1]) if np.isfinite(
-        ground_r[max(0, i - window + 1):i + 1]).any() else math.nan for i in range(frames)])
+    smoothed = np.full(frames, math.nan)
+    for i in range(frames):
+        recent = ground_r[max(0, i - window + 1):i + 1]
+        if np.isfinite(recent).any():
+            smoothed[i] = np.nanmean(recent)
     late = np.arange(frames) >= window
 
     def summary(err):
