@@ -162,6 +162,15 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN windows stay NaN
         g_m = np.nanmedian(np.stack([padded[:, :-2], padded[:, 1:-1], padded[:, 2:]]), axis=0)
+    # Where a hole at r - k or r + k left no difference, the medians of the 3x3 neighbourhoods there
+    # bridge it. Untested counted as ground: at 3 lux, 3 m from the yard's wall, the bricks' dark mortar
+    # rows left every fourth row of the wall untested, and half the "ground" fitted was wall (raw scale
+    # 0.86-0.94 with the scale right). Only the gaps: the 3x3 medians everywhere flagged true ground
+    # selectively and moved the 3-lux fits by 1-3 % (measured on the 52 fusion flights).
+    gap = ~np.isfinite(g_m)
+    if gap.any():
+        lm_s = _nanmedian3x3(lm)
+        g_m = np.where(gap, lm_s[2 * k:] - lm_s[:-2 * k], g_m)
     with np.errstate(invalid="ignore", divide="ignore"):
         flat[k:-k] = np.isfinite(g_m) & np.isfinite(g_p) & (np.abs(g_p) > 0.02) & (g_m / g_p < 0.5)
     # The first and last k rows have no centred window: they take the verdict of the nearest full one.
@@ -170,6 +179,18 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     flat[:k] = flat[k]
     flat[-k:] = flat[-k - 1]
     return flat
+
+
+def _nanmedian3x3(a: np.ndarray) -> np.ndarray:
+    """Median of the finite values in each pixel's 3x3 neighbourhood (NaN where there are none).
+    A sort along the stacked neighbours: np.nanmedian costs four times as much here."""
+    p = np.pad(a, 1, mode="constant", constant_values=np.nan)
+    h, w = a.shape
+    st = np.sort(np.stack([p[i:i + h, j:j + w] for i in range(3) for j in range(3)]), axis=0)  # NaN last
+    n = np.count_nonzero(np.isfinite(st), axis=0)
+    lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[None], 0)[0]
+    hi = np.take_along_axis(st, (n // 2)[None], 0)[0]
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
 
 
 def _tukey_cost(zm: np.ndarray, zp: np.ndarray, raw: "_Raw", c: float) -> float:

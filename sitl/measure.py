@@ -252,12 +252,16 @@ def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, f
         fused.append(depth_ratio(res.frame.depth_m, truth))
         unfused.append(depth_ratio(depth, truth))
     err = [abs(r - 1.0) * 100.0 for r in fused]
+    farther = [(r - 1.0) * 100.0 for r in fused]      # > 0: the fused depth reads farther than the truth
     two_s = int(round(2.0 * fps))
     return {"camera": camera, "scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,
             "fused_err_pct_mean": round(float(np.mean(err)), 2),
             "fused_err_pct_max_first_2s": round(max(err[:two_s]), 2),
             "fused_err_pct_max_after_2s": round(max(err[two_s:]), 2) if frames > two_s else None,
             "within_2pct_from_s": next((round(i / fps, 2) for i in range(frames) if max(err[i:]) < 2.0), None),
+            # The dangerous side on its own: the most the fused depth reads farther than the truth.
+            "fused_farther_pct_max_after_2s": round(max(0.0, max(farther[two_s:])), 2) if frames > two_s else None,
+            "fused_signed_pct_mean_after_2s": round(float(np.mean(farther[two_s:])), 2) if frames > two_s else None,
             "unfused_err_pct_mean": round(float(np.mean([abs(r - 1.0) * 100.0 for r in unfused])), 2)}
 
 

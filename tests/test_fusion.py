@@ -357,6 +357,23 @@ def test_a_wall_close_ahead_is_not_fitted_as_ground_in_the_bottom_rows():
         assert np.nanmedian(res.frame.depth_m[wall] / cam[wall]) < 1.03, i
 
 
+def test_a_wall_with_unmatched_rows_is_still_not_ground():
+    """The yard's brick wall at 3 lux: its dark mortar rows leave whole rows without depth. The
+    flatness test compared single pixels k rows apart, so a row with a hole k rows above or below went
+    untested and counted as ground: 3 m from the wall, half the "ground" fitted was wall, 15-20 % short
+    (raw scale 0.86-0.94 on a camera with the scale right, SITL yard demo)."""
+    from companion.fusion import _too_flat_for_ground
+    rows, cols, base, k = 40, 60, 30, 2
+    zp = np.repeat(np.linspace(6.0, 2.5, rows)[:, None], cols, axis=1)   # the level ground's depth
+    zm = zp.copy()
+    zm[:base] = 3.0 * (1.0 + 0.01 * np.random.default_rng(0).standard_normal((base, cols)))  # the wall
+    zm[2:base:4] = np.nan                                                  # every fourth row unmatched
+    flat = _too_flat_for_ground(zm, zp, k=k)
+    wall = np.isfinite(zm) & (np.arange(rows)[:, None] < base - k)
+    assert flat[wall].all()
+    assert not flat[base + k:].any()                                       # the ground below stays ground
+
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)

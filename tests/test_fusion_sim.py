@@ -40,10 +40,15 @@ def test_low_light_uvc_path_within_2_percent_within_2_s():
     """3 lux through the companion's own matcher (texture test, sub-pixel refinement) at 640x360: the
     camera's depth is then close enough to the truth that the laser's correction holds within 2 % from
     2 s of flight on, the issue's target (the SDK-model depth above is limited by OpenCV's pixel locking
-    to about 3 % in single frames). In this flight the error peaks at 2.1 % near 1.1 s."""
+    to about 3 % in single frames). This camera's ground reads about 0.9 % farther than the rest of the
+    image (docs/hardware.md, the floor), so a fit to the ground alone leaves the image a little near:
+    the safe side. Here it is 1.98 % off at worst after 2 s and at most 0.05 % farther than the truth;
+    while the fit also took the feet of poles and walls for ground, 1.25 % and 0.86 % farther."""
     results = list(fusion_frames(1.20, 0.05, 3.0, 45, 15.0, "640x360", 0, camera="uvc"))
-    errors = [abs(ratio(res.frame.depth_m, truth) - 1.0) for res, _, truth in results]
-    assert max(errors[30:]) < 0.02 and float(np.mean(errors)) < 0.01
+    signed = [ratio(res.frame.depth_m, truth) - 1.0 for res, _, truth in results]
+    errors = [abs(e) for e in signed]
+    assert max(errors[30:]) < 0.02 and float(np.mean(errors)) < 0.015
+    assert max(signed[30:]) < 0.005                      # never more than 0.5 % farther than it is
     assert all(abs(ratio(cam, truth) - 1.0) > 0.15 for _, cam, truth in results)
 
 
@@ -83,3 +88,31 @@ def test_true_ground_is_the_ground_and_not_the_wall():
              for i in (0, 2)]
     wall = np.isfinite(truth) & (np.abs(world[0] - 12.0) < 0.05) & (world[1] < -0.05)   # above its foot
     assert wall.sum() > 500 and not (g & wall).any()
+
+
+def test_hovering_near_the_brick_wall_at_3_lux_the_fit_stays_on_the_ground():
+    """The SITL demo's end: a level camera 1.5 m up, 3 m from the yard's brick wall, 3 lux. The mortar
+    rows leave rows of the wall unmatched; the flatness test used to leave the rows next to them
+    untested, and each frame's fit took the wall's base for ground read short (raw scale 0.86-0.94
+    with the scale right: the correction would have put the wall 6-14 % farther)."""
+    from companion.config import CameraConfig, FusionConfig, RangefinderConfig
+    from companion.frame import Attitude, Mount
+    from companion.fusion import ScaleFusion
+    from sitl.camera import StereoCamera, sim_depth_fn
+    from sitl.lidar import LidarLite, to_range_sample
+    from sitl.scene import get_scene
+    from sitl.vehicle import VehicleState
+    scene = get_scene("yard")
+    cam = StereoCamera(scene, "640x360", mount=Mount(x_m=0.1), depth_fn=sim_depth_fn(CameraConfig()))
+    laser = LidarLite(scene, mount=Mount(z_m=0.05), seed=1)
+    rng = np.random.default_rng(0)
+    raw = []
+    for i in range(4):
+        state = VehicleState(0.25 * i, (8.9, 0.0, -1.5))          # camera 3.0 m from the wall
+        frame = cam.capture(state, state.t_s, 3.0, rng, seq=i)
+        fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())   # each frame's own fit
+        res = fusion.update(frame, to_range_sample(laser.measure(state, state.t_s)),
+                            Attitude(state.t_s, 0.0, 0.0), state.t_s + 0.01)
+        assert res.raw_scale is not None, (i, res.reason)
+        raw.append(res.raw_scale)
+    assert abs(float(np.mean(raw)) - 1.0) < 0.03 and max(abs(r - 1.0) for r in raw) < 0.06, raw
