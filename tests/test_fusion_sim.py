@@ -91,7 +91,7 @@ def test_true_ground_is_the_ground_and_not_the_wall():
 
 
 def test_hovering_near_the_brick_wall_at_3_lux_the_fit_stays_on_the_ground():
-    """The SITL demo's end: a level camera 1.5 m up, 3 m from the yard's brick wall, 3 lux. The mortar
+    """Near the SITL demo's end: a level camera 1.5 m up, 3 m from the yard's brick wall, 3 lux. The mortar
     rows leave rows of the wall unmatched; the flatness test used to leave the rows next to them
     untested, and each frame's fit took the wall's base for ground read short (raw scale 0.86-0.94
     with the scale right: the correction would have put the wall 6-14 % farther)."""
