@@ -46,7 +46,8 @@ standard deviations, whichever is larger) is refused as a disagreement.
 
 Health states (``FusionResult.state``; ``reason`` says why in words):
 - ``fused``    the laser is fresh and valid and the scale was (re)estimated on this frame;
-- ``holding``  the laser is missing, stale, out of range or the ground is not in view: the last good
+- ``holding``  the laser is missing, stale, out of range, or the ground is not in view (or what the
+               laser's plane calls ground behaves like a wall's base: close to a wall): the last good
                estimate is applied while it is younger than ``fusion.hold_s``, confidence decaying;
 - ``disagree`` the laser and the camera disagree wildly (scale beyond ``fusion.max_scale_error`` or a
                jump past the gate): the held estimate is used while young, else nothing;
@@ -101,6 +102,9 @@ MAX_FRAME_SCATTER = 0.05   # frames' ground depth scattering more than this (RMS
                             # SPREAD_TIME_S) is no calibration: measured 1.1-1.4 % at 3-300 lux, 10-20 %
                             # at 1 lux and below, where the ground read 8-10 % short and the correction
                             # would have put every obstacle that much farther
+WALL_SLOPE = -0.25          # the fit's inliers' ln(measured / predicted) against ln(predicted) is 0 on
+                            # ground and -1 on a wall (its depth does not grow with the prediction):
+                            # a slope this steep, and significant, says the "ground" is a wall's base
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
 
@@ -191,6 +195,27 @@ def _nanmedian3x3(a: np.ndarray) -> np.ndarray:
     lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[None], 0)[0]
     hi = np.take_along_axis(st, (n // 2)[None], 0)[0]
     return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
+def _wall_like(zm: np.ndarray, zp: np.ndarray, wts: np.ndarray) -> bool:
+    """True when the fit's inliers behave like a wall, not ground: ln(zm / zp) falls with ln(zp) by a
+    slope steeper than WALL_SLOPE, by more than four standard errors. A scale or a few centimetres
+    of offset leave the slope near 0 (measured on the fusion flights: -0.11 at worst, 3 lux)."""
+    m = wts > 0
+    if np.count_nonzero(m) < MIN_GROUND_PX:
+        return False
+    w = wts[m] / wts[m].max()
+    x, y = np.log(zp[m]), np.log(zm[m] / zp[m])
+    sw = w.sum()
+    xm, ym = float(w @ x) / sw, float(w @ y) / sw
+    sxx = float(w @ (x - xm) ** 2)
+    if sxx <= 0.0:
+        return False
+    b = float(w @ ((x - xm) * (y - ym))) / sxx
+    resid2 = float(w @ (y - ym - b * (x - xm)) ** 2) / sw
+    n_eff = sw * sw / float(w @ w)
+    se = math.sqrt(resid2 / max(n_eff * sxx / sw, 1e-12))
+    return b < WALL_SLOPE and b < -4.0 * se
 
 
 def _tukey_cost(zm: np.ndarray, zp: np.ndarray, raw: "_Raw", c: float) -> float:
@@ -307,6 +332,7 @@ class ScaleFusion:
         self._rays: tuple[np.ndarray, np.ndarray] | None = None
         self.counts = {s: 0 for s in STATES}
         self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame
+        self.ground_problem: str | None = None     # why the last frame had no ground fit, if not "not in view"
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
@@ -340,6 +366,7 @@ class ScaleFusion:
 
         raw, z_pred_full, inliers = None, None, 0
         self.last_tilt_deg = None
+        self.ground_problem = None
         if problem is None:
             if self.rcfg.orientation == "down":
                 n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, frame.mount)
@@ -351,7 +378,8 @@ class ScaleFusion:
             else:
                 raw = self._fit_forward(depth, frame.mount, intr, range_m)
             if raw is None:
-                problem = "ground not in view" if self.rcfg.orientation == "down" else "beam not measured"
+                problem = (self.ground_problem or "ground not in view") if self.rcfg.orientation == "down" \
+                    else "beam not measured"
             else:
                 inliers = raw.inliers
 
@@ -449,10 +477,16 @@ class ScaleFusion:
             if _tukey_cost(zm, zp_turned, fit[0], c) >= _tukey_cost(zm, zp_best, best[0], c):
                 break
             plane, best, zp_best = turned, fit, zp_turned
-        final = self._fit_scale(zm, predicted_ground_depth(*plane, xs, ys).astype(np.float64))
+        zp_final = predicted_ground_depth(*plane, xs, ys).astype(np.float64)
+        final = self._fit_scale(zm, zp_final)
         if final is not None:
-            best = final
+            best, zp_best = final, zp_final
         self.last_tilt_deg = math.degrees(math.acos(min(1.0, float(plane[0] @ level[0]))))
+        if _wall_like(zm, zp_best, best[1]):
+            # Close to a wall only the bottom rows see ground and its base fills the rest: the fit read
+            # 0.68-0.92 with the scale right 2.3 m from the yard's wall at 3 lux (the wall 8-47 % farther).
+            self.ground_problem = "ground in view is the base of a wall (its depth does not fall with the rows)"
+            return None, plane
         return best[0], plane
 
     def _tilted_plane(self, zm, xs, ys, wts, offset_m, plane, level, hit_c):

@@ -374,6 +374,27 @@ def test_a_wall_with_unmatched_rows_is_still_not_ground():
     assert not flat[base + k:].any()                                       # the ground below stays ground
 
 
+def test_a_fit_whose_ground_behaves_like_a_wall_is_recognised():
+    """ln(measured / predicted) against ln(predicted): 0 on ground whatever the scale and a small
+    offset, -1 on a wall (its depth does not grow with the ground's prediction)."""
+    from companion.fusion import _wall_like
+    rng = np.random.default_rng(2)
+    zp = np.linspace(2.4, 4.5, 600)
+    noise = np.exp(0.03 * rng.standard_normal(zp.size))
+    w = np.ones_like(zp)
+    assert not _wall_like(1.2 * zp * noise, zp, w)
+    assert not _wall_like((0.85 * zp + 0.05) * noise, zp, w)
+    assert _wall_like(np.full_like(zp, 2.3) * noise, zp, w)
+    mixed = np.where(np.arange(zp.size) % 2 == 0, zp, 2.3) * noise           # half ground, half wall
+    assert _wall_like(mixed, zp, w)
+    # Too little depth span to tell: noise alone never trips it.
+    zp_narrow = np.linspace(5.0, 5.1, 300)
+    trips = sum(_wall_like(zp_narrow * np.exp(0.05 * rng.standard_normal(300)), zp_narrow, np.ones(300))
+                for _ in range(50))
+    assert trips == 0
+    assert not _wall_like(zp, zp, np.zeros_like(zp))                          # no inliers: no verdict
+
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)

@@ -90,11 +90,12 @@ def test_true_ground_is_the_ground_and_not_the_wall():
     assert wall.sum() > 500 and not (g & wall).any()
 
 
-def test_hovering_near_the_brick_wall_at_3_lux_the_fit_stays_on_the_ground():
-    """Near the SITL demo's end: a level camera 1.5 m up, 3 m from the yard's brick wall, 3 lux. The mortar
-    rows leave rows of the wall unmatched; the flatness test used to leave the rows next to them
-    untested, and each frame's fit took the wall's base for ground read short (raw scale 0.86-0.94
-    with the scale right: the correction would have put the wall 6-14 % farther)."""
+def test_hovering_near_the_brick_wall_at_3_lux_the_wall_is_not_fitted_as_ground():
+    """Near the SITL demo's end: a level camera 1.5 m up, 3 m and 2.3 m from the yard's brick wall,
+    3 lux. Only the bottom rows see ground; the rest of the ground window is the wall's base, which
+    reads short against the ground's prediction. Each frame's fit took it for ground (raw scale
+    0.68-0.94 with the scale right: applied, the wall would be reported 6-47 % farther). Now the fit
+    is refused, by name, or stays on the ground."""
     from companion.config import CameraConfig, FusionConfig, RangefinderConfig
     from companion.frame import Attitude, Mount
     from companion.fusion import ScaleFusion
@@ -106,13 +107,16 @@ def test_hovering_near_the_brick_wall_at_3_lux_the_fit_stays_on_the_ground():
     cam = StereoCamera(scene, "640x360", mount=Mount(x_m=0.1), depth_fn=sim_depth_fn(CameraConfig()))
     laser = LidarLite(scene, mount=Mount(z_m=0.05), seed=1)
     rng = np.random.default_rng(0)
-    raw = []
-    for i in range(4):
-        state = VehicleState(0.25 * i, (8.9, 0.0, -1.5))          # camera 3.0 m from the wall
+    refused = 0
+    for i, wall_m in enumerate((3.0, 3.0, 3.0, 2.3, 2.3, 2.3)):
+        state = VehicleState(0.25 * i, (12.0 - wall_m - 0.1, 0.0, -1.5))   # the camera is 0.1 m ahead
         frame = cam.capture(state, state.t_s, 3.0, rng, seq=i)
         fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())   # each frame's own fit
         res = fusion.update(frame, to_range_sample(laser.measure(state, state.t_s)),
                             Attitude(state.t_s, 0.0, 0.0), state.t_s + 0.01)
-        assert res.raw_scale is not None, (i, res.reason)
-        raw.append(res.raw_scale)
-    assert abs(float(np.mean(raw)) - 1.0) < 0.03 and max(abs(r - 1.0) for r in raw) < 0.06, raw
+        if res.raw_scale is None:
+            assert "base of a wall" in res.reason, (i, res.reason)
+            refused += 1
+        else:
+            assert abs(res.raw_scale - 1.0) < 0.04, (i, wall_m, res.raw_scale)
+    assert refused >= 3                                   # at 2.3 m there is next to no ground at all
