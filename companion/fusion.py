@@ -47,7 +47,8 @@ standard deviations, whichever is larger) is refused as a disagreement.
 Health states (``FusionResult.state``; ``reason`` says why in words):
 - ``fused``    the laser is fresh and valid and the scale was (re)estimated on this frame;
 - ``holding``  the laser is missing, stale, out of range, or the ground is not in view (or what the
-               laser's plane calls ground behaves like a wall's base: close to a wall): the last good
+               laser's plane calls ground behaves like a wall's base, close to a wall; or under
+               MIN_GROUND_MEASURED of it has depth, in the dark): the last good
                estimate is applied while it is younger than ``fusion.hold_s``, confidence decaying;
 - ``disagree`` the laser and the camera disagree wildly (scale beyond ``fusion.max_scale_error`` or a
                jump past the gate): the held estimate is used while young, else nothing;
@@ -105,6 +106,9 @@ MAX_FRAME_SCATTER = 0.05   # frames' ground depth scattering more than this (RMS
 WALL_SLOPE = -0.25          # the fit's inliers' ln(measured / predicted) against ln(predicted) is 0 on
                             # ground and -1 on a wall (its depth does not grow with the prediction):
                             # a slope this steep, and significant, says the "ground" is a wall's base
+MIN_GROUND_MEASURED = 0.01  # share of the near field's ground pixels with depth needed for a fit; over
+                            # the yard flight (lowest / median): 3 lux 1.7 / 2.4 % (dark grass), 1 lux
+                            # 0.2 / 0.4 %, 0.3 lux 0.0 / 0.2 %, mismatches that read 8-10 % short
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
 
@@ -195,6 +199,16 @@ def _nanmedian3x3(a: np.ndarray) -> np.ndarray:
     lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[None], 0)[0]
     hi = np.take_along_axis(st, (n // 2)[None], 0)[0]
     return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+
+
+def _near_ground_measured(zm: np.ndarray, zp: np.ndarray, min_depth_m: float, max_depth_m: float) -> float:
+    """Share of the pixels the ground plane predicts within the fit's near field that have a measured
+    depth (walls already taken out of ``zm``); 0 when the plane predicts no ground in range."""
+    pred = np.isfinite(zp) & (zp > min_depth_m) & (zp < max_depth_m)
+    if not pred.any():
+        return 0.0
+    near = pred & (zp <= max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(zp[pred]))))
+    return float(np.count_nonzero(near & np.isfinite(zm))) / float(np.count_nonzero(near))
 
 
 def _wall_like(zm: np.ndarray, zp: np.ndarray, wts: np.ndarray) -> bool:
@@ -455,6 +469,11 @@ class ScaleFusion:
         # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
         # (measured: offsets at their bound) before the normal has been corrected.
         zp_best = zp_level.ravel().astype(np.float64)
+        measured = _near_ground_measured(zm, zp_best, self.min_depth_m, self.max_depth_m)
+        if measured < MIN_GROUND_MEASURED:
+            self.ground_problem = (f"ground barely measured: {100 * measured:.1f} % of it has depth "
+                                   f"(at least {100 * MIN_GROUND_MEASURED:.0f} %)")
+            return None, level
         first = self._fit_scale(zm, zp_best, allow_offset=False)
         if first is None:
             return None, level

@@ -395,6 +395,30 @@ def test_a_fit_whose_ground_behaves_like_a_wall_is_recognised():
     assert not _wall_like(zp, zp, np.zeros_like(zp))                          # no inliers: no verdict
 
 
+def test_a_ground_barely_measured_is_not_calibrated_against():
+    """At 0.3 lux a few tenths of a per cent of the ground has depth, and those are mismatches that read
+    short: fitted, they moved the scale toward 0.9 and the wall farther, for about a second before the
+    scatter gate tripped (docs/simulation.md). Under 1 % of the near ground measured: no fit, by name."""
+    rcfg = RangefinderConfig()
+    mount = Mount(pitch_deg=-10.0, x_m=0.1)
+    alt, roll, pitch = 2.0, 0.0, 0.0
+    world = World(1e6, [])
+    z = true_depth(world, HALF, mount, alt, roll, pitch)
+    r = laser_range_m(world, rcfg, alt, roll, pitch)
+
+    def first_fit(holes: float) -> "FusionResult":
+        cam = camera_depth(0.9 * z, 1.0, 0.0, np.random.default_rng(8), holes=holes, intr=HALF)
+        fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
+        return fusion.update(DepthFrame(0.0, cam, HALF, mount, "test", 0),
+                             RangeSample(0.0, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                             Attitude(0.0, roll, pitch), 0.01)
+
+    dark = first_fit(0.997)                  # ~0.3 % measured: still far more than MIN_GROUND_PX pixels
+    assert dark.raw_scale is None and dark.state == "unfused" and "barely measured" in dark.reason
+    lit = first_fit(0.95)                    # 5 % measured, as the yard's grass at 3 lux
+    assert lit.state == "fused" and lit.raw_scale == pytest.approx(0.9, abs=0.02)
+
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)
