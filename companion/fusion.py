@@ -346,7 +346,7 @@ class ScaleFusion:
         self._rays: tuple[np.ndarray, np.ndarray] | None = None
         self.counts = {s: 0 for s in STATES}
         self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame
-        self.ground_problem: str | None = None     # why the last frame had no ground fit, if not "not in view"
+        self._ground_problem: str | None = None     # why the last frame had no ground fit, if not "not in view"
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
@@ -380,7 +380,7 @@ class ScaleFusion:
 
         raw, z_pred_full, inliers = None, None, 0
         self.last_tilt_deg = None
-        self.ground_problem = None
+        self._ground_problem = None
         if problem is None:
             if self.rcfg.orientation == "down":
                 n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, frame.mount)
@@ -392,7 +392,7 @@ class ScaleFusion:
             else:
                 raw = self._fit_forward(depth, frame.mount, intr, range_m)
             if raw is None:
-                problem = (self.ground_problem or "ground not in view") if self.rcfg.orientation == "down" \
+                problem = (self._ground_problem or "ground not in view") if self.rcfg.orientation == "down" \
                     else "beam not measured"
             else:
                 inliers = raw.inliers
@@ -471,7 +471,7 @@ class ScaleFusion:
         zp_best = zp_level.ravel().astype(np.float64)
         measured = _near_ground_measured(zm, zp_best, self.min_depth_m, self.max_depth_m)
         if measured < MIN_GROUND_MEASURED:
-            self.ground_problem = (f"ground barely measured: {100 * measured:.1f} % of it has depth "
+            self._ground_problem = (f"ground barely measured: {100 * measured:.1f} % of it has depth "
                                    f"(at least {100 * MIN_GROUND_MEASURED:.0f} %)")
             return None, level
         first = self._fit_scale(zm, zp_best, allow_offset=False)
@@ -503,8 +503,8 @@ class ScaleFusion:
         self.last_tilt_deg = math.degrees(math.acos(min(1.0, float(plane[0] @ level[0]))))
         if _wall_like(zm, zp_best, best[1]):
             # Close to a wall only the bottom rows see ground and its base fills the rest: the fit read
-            # 0.68-0.92 with the scale right 2.3 m from the yard's wall at 3 lux (the wall 8-47 % farther).
-            self.ground_problem = "ground in view is the base of a wall (its depth does not fall with the rows)"
+            # 0.68-0.92 with the scale right 2.3 m from the yard's wall at 3 lux (the wall 9-47 % farther).
+            self._ground_problem = "ground in view is the base of a wall (its depth does not fall with the rows)"
             return None, plane
         return best[0], plane
 
