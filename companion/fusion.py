@@ -201,13 +201,19 @@ def _nanmedian3x3(a: np.ndarray) -> np.ndarray:
     return np.where(n > 0, 0.5 * (lo + hi), np.nan)
 
 
+def near_field_m(nearest_m: float) -> float:
+    """How far out ground pixels are used, given the nearest ground (far ground is noisy, sigma ~ Z^2,
+    and mixes with the bases of walls)."""
+    return max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * nearest_m)
+
+
 def _near_ground_measured(zm: np.ndarray, zp: np.ndarray, min_depth_m: float, max_depth_m: float) -> float:
     """Share of the pixels the ground plane predicts within the fit's near field that have a measured
     depth (walls already taken out of ``zm``); 0 when the plane predicts no ground in range."""
     pred = np.isfinite(zp) & (zp > min_depth_m) & (zp < max_depth_m)
     if not pred.any():
         return 0.0
-    near = pred & (zp <= max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(zp[pred]))))
+    near = pred & (zp <= near_field_m(float(np.min(zp[pred]))))
     return float(np.count_nonzero(near & np.isfinite(zm))) / float(np.count_nonzero(near))
 
 
@@ -537,7 +543,7 @@ class ScaleFusion:
         if np.count_nonzero(ok) < MIN_GROUND_PX:
             return None
         # Far ground is noisy (sigma ~ Z^2) and mixes with the bases of walls: keep the near field.
-        ok &= zp_all <= max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(zp_all[ok])))
+        ok &= zp_all <= near_field_m(float(np.min(zp_all[ok])))
         band = math.log(1.0 + self.cfg.max_scale_error) + 0.05
         with np.errstate(divide="ignore", invalid="ignore"):
             lr_all = np.log(zm_all / zp_all)

@@ -251,8 +251,8 @@ def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, f
     for res, depth, truth in fusion_frames(scale, offset_m, lux, frames, fps, resolution, seed, camera=camera):
         fused.append(depth_ratio(res.frame.depth_m, truth))
         unfused.append(depth_ratio(depth, truth))
-    err = [abs(r - 1.0) * 100.0 for r in fused]
     farther = [(r - 1.0) * 100.0 for r in fused]      # > 0: the fused depth reads farther than the truth
+    err = [abs(f) for f in farther]
     two_s = int(round(2.0 * fps))
     return {"camera": camera, "scale": scale, "offset_m": offset_m, "lux": lux, "frames": frames,
             "fused_err_pct_mean": round(float(np.mean(err)), 2),
@@ -301,7 +301,7 @@ def fusion_floor(lux: float, camera: str = "uvc", frames: int = 60, fps: float =
     as the scale is right), an oracle that applies each frame's exact ground ratio, and one that
     applies the mean of the last 2 s of them (a perfect fit behind a 2-s filter). No fusion code is
     involved: this bounds what a ground-referenced fusion could do on this camera."""
-    from companion.fusion import NEAR_FIELD_FACTOR, NEAR_FIELD_MIN_M
+    from companion.fusion import near_field_m
     from .scene import get_scene
     scene = get_scene("yard")
     cam = _yard_camera(scene, resolution, camera)
@@ -313,7 +313,7 @@ def fusion_floor(lux: float, camera: str = "uvc", frames: int = 60, fps: float =
         frame = cam.capture(state, t, lux, rng, seq=i)
         truth = frame.truth_m.astype(np.float64)
         on_ground = true_ground(cam, state, truth)
-        near_m = max(NEAR_FIELD_MIN_M, NEAR_FIELD_FACTOR * float(np.min(truth[on_ground]))) if on_ground.any() else 0.0
+        near_m = near_field_m(float(np.min(truth[on_ground]))) if on_ground.any() else 0.0
         ok = on_ground & (truth <= near_m) & np.isfinite(frame.depth_m) & (frame.depth_m > 0)
         image.append(depth_ratio(frame.depth_m, frame.truth_m))
         ground.append(float(np.median(frame.depth_m[ok] / truth[ok])) if np.count_nonzero(ok) >= 20 else math.nan)
