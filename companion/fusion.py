@@ -54,7 +54,8 @@ Health states (``FusionResult.state``; ``reason`` says why in words):
                jump past the gate): the held estimate is used while young, else nothing;
 - ``unfused``  no usable estimate (never had one, hold expired, fusion disabled), or the ground
                scatters from frame to frame by more than MAX_FRAME_SCATTER (in the dark it is
-               mismatches, and reads short): depth passes through unchanged with scale 1.
+               mismatches, and reads short), or the estimate would move depth farther and has not yet
+               been confident (CONFIDENT) once: depth passes through unchanged with scale 1.
 
 Coordinates follow companion/frame.py: camera x right, y down, z forward; body FRD; mount yaw, pitch,
 roll applied in that order; vehicle attitude aerospace roll/pitch (yaw is irrelevant to a level plane).
@@ -75,7 +76,8 @@ from .frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample, body_fr
 STATES = ("fused", "holding", "disagree", "unfused")
 
 GATE = 0.08                 # relative jump from a confident filtered scale refused as a disagreement
-CONFIDENT = 0.5             # the gate only applies once the filter is this confident
+CONFIDENT = 0.5             # the gate only applies once the filter is this confident, and a correction
+                            # toward farther depth only once it has been
 SIGMA_SCALE = 0.02          # nominal 1-sigma of one frame's scale estimate: sizes the process noise
 SIGMA_OFFSET_M = 0.03       # ... and of its offset
 SPREAD_TIME_S = 1.0         # time constant of the frame-to-frame scatter estimate
@@ -309,6 +311,7 @@ class _Estimate:
     t_s: float                          # when it was last confirmed by a good raw estimate
     cov: np.ndarray | None = None       # 2x2 covariance of (scale, offset_m)
     inflation: float = INFLATION_0      # fit information / this = what one frame is worth (learned)
+    confirmed: bool = False             # its confidence has reached CONFIDENT at least once
 
     @property
     def var_scale(self) -> float:
@@ -414,6 +417,13 @@ class ScaleFusion:
             est, state = None, "unfused"
             reason = (f"camera's ground too noisy to calibrate against: frames scatter by {100 * scatter:.0f} % "
                       f"(limit {100 * MAX_FRAME_SCATTER:.0f} %)")
+        # A correction that would report obstacles farther waits until the filter is confident: the
+        # first fits of a dim ground (1 lux, mostly mismatches reading short) read the scale 5 % low
+        # at confidence 0 and were applied in full. One that brings depth nearer is applied at once.
+        if est is not None and not est.confirmed and self._reads_farther(est):
+            reason = (f"acquiring: a correction that reads depth farther (scale {est.scale:.3f}) waits for "
+                      f"confidence {CONFIDENT:.2f} (now {est.confidence:.2f})")
+            est, state = None, "unfused"
         mask = no_ground
         if z_pred_full is not None:
             mask = self._ground_mask(depth, z_pred_full, est)
@@ -661,6 +671,7 @@ class ScaleFusion:
             cov = np.linalg.inv(info)
             self._est = _Estimate(float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M)), 0.0, now_s, cov)
             self._est.confidence = _confidence(self._est.var_scale)
+            self._est.confirmed = self._est.confidence >= CONFIDENT
             return "fused", "laser fresh"
         # Random-walk process noise sized so that at the nominal noise the steady gain is dt / tau,
         # i.e. the filter behaves like a first-order lag with time constant fusion.smoothing_s.
@@ -694,6 +705,7 @@ class ScaleFusion:
         x = est.cov @ (p_inv @ x + raw.info_vec / factor)
         est.scale, est.offset_m = float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M))
         est.confidence = _confidence(est.var_scale)
+        est.confirmed = est.confirmed or est.confidence >= CONFIDENT
         est.t_s = now_s
         return "fused", "laser fresh"
 
@@ -706,7 +718,12 @@ class ScaleFusion:
         if age > self.cfg.hold_s:
             return None
         decay = 1.0 if age <= 0 else max(0.0, 1.0 - age / max(self.cfg.hold_s, 1e-6))
-        return _Estimate(est.scale, est.offset_m, est.confidence * decay, est.t_s)
+        return _Estimate(est.scale, est.offset_m, est.confidence * decay, est.t_s, confirmed=est.confirmed)
+
+    def _reads_farther(self, est: _Estimate) -> bool:
+        """Would applying ``est`` put any depth in the camera's range farther than measured?
+        (Z - offset) / scale - Z is linear in Z, so the two ends of the range decide."""
+        return any((z - est.offset_m) / est.scale > z * (1.0 + 1e-6) for z in (self.min_depth_m, self.max_depth_m))
 
     def _ground_mask(self, depth: np.ndarray, z_pred: np.ndarray, est: _Estimate | None) -> np.ndarray:
         scale, offset = (est.scale, est.offset_m) if est is not None else (1.0, 0.0)

@@ -104,6 +104,20 @@ def test_temporal_averages_static_noise_and_follows_a_new_obstacle_at_once():
     assert np.all(np.isnan(first.depth_m))
 
 
+def test_temporal_bridges_a_hole_only_after_three_agreeing_frames_and_for_at_most_n_minus_2():
+    def bridged(agreeing: int, holes: int) -> list[bool]:
+        enh = make_enhancer("temporal", EnhancerConfig(temporal_frames=5))
+        for i in range(agreeing):
+            enh.enhance(frame_of(np.full((8, 8), 3.0, np.float32), t_s=i / 30))
+        return [bool(np.isfinite(enh.enhance(frame_of(np.full((8, 8), np.nan, np.float32),
+                                                       t_s=(agreeing + k) / 30)).depth_m).all())
+                for k in range(holes)]
+
+    assert bridged(2, 1) == [False]
+    assert bridged(3, 2) == [True, False]
+    assert bridged(8, 4) == [True, True, True, False]     # N = 5: at most N - 2 frames stale
+
+
 def test_temporal_resets_on_time_jump():
     enh = make_enhancer("temporal", EnhancerConfig())
     for i in range(3):

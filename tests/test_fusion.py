@@ -292,8 +292,9 @@ def test_a_near_wall_does_not_pull_the_scale(scale):
         res = fusion.update(DepthFrame(0.1 * i, cam, HALF, mount, "test", i),
                             RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
                             Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
-        assert res.state == "fused"
-        assert abs(res.scale / scale - 1.0) < 0.02, (i, res.scale)
+        # A first fit that would move depth farther (scale < 1) is not applied yet (confidence 0).
+        assert res.state == ("fused" if scale > 1 else "unfused"), res.reason
+        assert abs(res.raw_scale / scale - 1.0) < 0.02, (i, res.raw_scale)
     # The test itself: scale-invariant, the wall flat, the floor not.
     a = _too_flat_for_ground(z.astype(np.float64), floor_only.astype(np.float64), k=6)
     b = _too_flat_for_ground(1.3 * z.astype(np.float64), floor_only.astype(np.float64), k=6)
@@ -323,9 +324,11 @@ def test_the_estimate_does_not_depend_on_the_scale_it_corrects(scale):
     out = []
     for k in (1.0, scale):
         fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
-        res = fusion.update(DepthFrame(0.0, (cam * np.float32(k)).astype(np.float32), HALF, mount, "test", 0),
-                            RangeSample(0.0, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
-                            Attitude(0.0, roll, pitch), 0.01)
+        for i in range(6):      # the same frame again until the estimate is confident (and applied)
+            res = fusion.update(DepthFrame(0.1 * i, (cam * np.float32(k)).astype(np.float32), HALF, mount,
+                                           "test", i),
+                                RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                                Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
         assert res.state == "fused"
         out.append(res)
     assert out[1].raw_scale / out[0].raw_scale == pytest.approx(scale, rel=2e-3)
@@ -416,7 +419,40 @@ def test_a_ground_barely_measured_is_not_calibrated_against():
     dark = first_fit(0.997)                  # ~0.3 % measured: still far more than MIN_GROUND_PX pixels
     assert dark.raw_scale is None and dark.state == "unfused" and "barely measured" in dark.reason
     lit = first_fit(0.95)                    # 5 % measured, as the yard's grass at 3 lux
-    assert lit.state == "fused" and lit.raw_scale == pytest.approx(0.9, abs=0.02)
+    assert lit.raw_scale == pytest.approx(0.9, abs=0.02) and "barely" not in lit.reason
+
+
+def test_a_correction_toward_farther_depth_waits_until_confident_one_toward_nearer_does_not():
+    """At 1 lux the first fits of a dim ground (mismatches reading short) put the scale 5 % low at
+    confidence 0, and applying them reported the wall 5 % farther (docs/hardware.md). A camera reading
+    near is left uncorrected -- the safe side -- until the filter is confident; one reading far is
+    corrected from its first frame."""
+    rcfg = RangefinderConfig()
+    mount = Mount(pitch_deg=-10.0, x_m=0.1)
+    alt, roll, pitch = 2.0, 0.0, 0.0
+    world = World(1e6, [])
+    z = true_depth(world, HALF, mount, alt, roll, pitch)
+    r = laser_range_m(world, rcfg, alt, roll, pitch)
+
+    def frames(scale: float, n: int):
+        fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
+        rng = np.random.default_rng(5)
+        for i in range(n):
+            cam = camera_depth(z, scale, 0.0, rng, intr=HALF)
+            yield cam, fusion.update(DepthFrame(0.1 * i, cam, HALF, mount, "test", i),
+                                     RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                                     Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
+
+    far = [res for _, res in frames(1.2, 3)]
+    assert all(res.state == "fused" and res.scale == pytest.approx(1.2, abs=0.03) for res in far)
+    near = list(frames(0.85, 12))
+    waiting = [res for _, res in near if res.state == "unfused"]
+    assert 1 <= len(waiting) <= 8
+    for cam, res in near[:len(waiting)]:
+        assert res.state == "unfused" and "acquiring" in res.reason and res.scale == 1.0
+        assert np.array_equal(res.frame.depth_m, cam, equal_nan=True)     # as measured: never farther
+    assert all(res.state == "fused" and res.scale == pytest.approx(0.85, abs=0.02)
+               for _, res in near[len(waiting):])
 
 
 # --- health and fall-backs ------------------------------------------------------------------------

@@ -158,8 +158,10 @@ class Temporal:
 
     A measurement that agrees with the pixel's running estimate (within ``rel``) is averaged into
     it (up to N frames: noise falls as 1/sqrt(n)); one that disagrees replaces it at once, so a new
-    obstacle is never delayed. A hole keeps the estimate of a pixel seen in at least two agreeing
-    frames, with a confidence that decays by 1/N per missing frame. O(1) per frame.
+    obstacle is never delayed. Each missing frame takes one off a pixel's count of agreeing frames,
+    and a hole keeps the running estimate while that count is still at least two: a pixel needs three
+    agreeing frames before a one-frame hole is bridged, and is bridged for at most N - 2 frames
+    (stale by that much when the camera moves). O(1) per frame.
     """
 
     name = "temporal"
