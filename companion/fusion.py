@@ -77,7 +77,9 @@ STATES = ("fused", "holding", "disagree", "unfused")
 
 GATE = 0.08                 # relative jump from a confident filtered scale refused as a disagreement
 CONFIDENT = 0.5             # the gate only applies once the filter is this confident, and a correction
-                            # toward farther depth only once it has been
+                            # toward farther depth only once it has been, over CONFIRM_FITS fits
+CONFIRM_FITS = 5            # 0.3 lux by the yard's wall: two wall-base fits made a "confident" 0.88,
+                            # held for 2 s; in good light confidence takes 5 fits anyway
 SIGMA_SCALE = 0.02          # nominal 1-sigma of one frame's scale estimate: sizes the process noise
 SIGMA_OFFSET_M = 0.03       # ... and of its offset
 SPREAD_TIME_S = 1.0         # time constant of the frame-to-frame scatter estimate
@@ -311,7 +313,8 @@ class _Estimate:
     t_s: float                          # when it was last confirmed by a good raw estimate
     cov: np.ndarray | None = None       # 2x2 covariance of (scale, offset_m)
     inflation: float = INFLATION_0      # fit information / this = what one frame is worth (learned)
-    confirmed: bool = False             # its confidence has reached CONFIDENT at least once
+    fits: int = 1                       # frames' fits combined into it
+    confirmed: bool = False             # CONFIDENT once, over at least CONFIRM_FITS fits
 
     @property
     def var_scale(self) -> float:
@@ -671,7 +674,7 @@ class ScaleFusion:
             cov = np.linalg.inv(info)
             self._est = _Estimate(float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M)), 0.0, now_s, cov)
             self._est.confidence = _confidence(self._est.var_scale)
-            self._est.confirmed = self._est.confidence >= CONFIDENT
+            self._est.confirmed = False          # one fit is never enough (CONFIRM_FITS)
             return "fused", "laser fresh"
         # Random-walk process noise sized so that at the nominal noise the steady gain is dt / tau,
         # i.e. the filter behaves like a first-order lag with time constant fusion.smoothing_s.
@@ -705,7 +708,8 @@ class ScaleFusion:
         x = est.cov @ (p_inv @ x + raw.info_vec / factor)
         est.scale, est.offset_m = float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M))
         est.confidence = _confidence(est.var_scale)
-        est.confirmed = est.confirmed or est.confidence >= CONFIDENT
+        est.fits += 1
+        est.confirmed = est.confirmed or (est.confidence >= CONFIDENT and est.fits >= CONFIRM_FITS)
         est.t_s = now_s
         return "fused", "laser fresh"
 
