@@ -54,8 +54,10 @@ Health states (``FusionResult.state``; ``reason`` says why in words):
                jump past the gate): the held estimate is used while young, else nothing;
 - ``unfused``  no usable estimate (never had one, hold expired, fusion disabled), or the ground
                scatters from frame to frame by more than MAX_FRAME_SCATTER (in the dark it is
-               mismatches, and reads short), or the estimate would move depth farther and has not yet
-               been confident (CONFIDENT) once: depth passes through unchanged with scale 1.
+               mismatches, and reads short): depth passes through unchanged with scale 1.
+
+While the estimate has not yet been confident (CONFIDENT over CONFIRM_FITS fits) it is applied only
+where it brings depth nearer, min(measured, corrected), and the reason starts "acquiring".
 
 Coordinates follow companion/frame.py: camera x right, y down, z forward; body FRD; mount yaw, pitch,
 roll applied in that order; vehicle attitude aerospace roll/pitch (yaw is irrelevant to a level plane).
@@ -289,7 +291,8 @@ class FusionResult:
     """What fusion made of one frame.
 
     ``frame`` carries the corrected depth (the input frame untouched when nothing was applied);
-    ``scale``/``offset_m`` are what was applied (``(Z - offset_m) / scale``; 1 and 0 = nothing);
+    ``scale``/``offset_m`` are what was applied (``(Z - offset_m) / scale``; 1 and 0 = nothing; while
+    the reason says "acquiring", only where that is nearer than ``Z``);
     ``confidence`` in [0, 1]; ``state`` one of STATES; ``ground_mask`` bool HxW, True on pixels that lie
     on the predicted ground (all False when the ground is unknown); ``reason`` a short why.
     """
@@ -420,17 +423,18 @@ class ScaleFusion:
             est, state = None, "unfused"
             reason = (f"camera's ground too noisy to calibrate against: frames scatter by {100 * scatter:.0f} % "
                       f"(limit {100 * MAX_FRAME_SCATTER:.0f} %)")
-        # A correction that would report obstacles farther waits until the filter is confident: the
-        # first fits of a dim ground (1 lux, mostly mismatches reading short) read the scale 5 % low
-        # at confidence 0 and were applied in full. One that brings depth nearer is applied at once.
-        if est is not None and not est.confirmed and self._reads_farther(est):
-            reason = (f"acquiring: a correction that reads depth farther (scale {est.scale:.3f}) waits for "
-                      f"confidence {CONFIDENT:.2f} (now {est.confidence:.2f})")
-            est, state = None, "unfused"
+        # Until the filter has been confident (over CONFIRM_FITS fits) a correction only ever brings
+        # depth nearer: the first fits of a dim ground (1 lux, mostly mismatches reading short) read
+        # the scale 5 % low at confidence 0 and were applied in full; by the wall at 0.3 lux two
+        # wall-base fits made a "confident" 0.88. A camera reading far is corrected from frame one.
+        nearer_only = est is not None and not est.confirmed and self._reads_farther(est)
+        if nearer_only:
+            reason = (f"acquiring: corrected only where that brings depth nearer until confident "
+                      f"(scale {est.scale:.3f}, confidence {est.confidence:.2f}, fits {est.fits})")
         mask = no_ground
         if z_pred_full is not None:
             mask = self._ground_mask(depth, z_pred_full, est)
-        return self._finish(frame, est, state, reason, mask, raw, inliers)
+        return self._finish(frame, est, state, reason, mask, raw, inliers, nearer_only)
 
     # --- laser ------------------------------------------------------------------------------
     def _laser_at(self, sample: RangeSample | None, frame_t_s: float, now_s: float) -> tuple[str | None, float]:
@@ -722,7 +726,8 @@ class ScaleFusion:
         if age > self.cfg.hold_s:
             return None
         decay = 1.0 if age <= 0 else max(0.0, 1.0 - age / max(self.cfg.hold_s, 1e-6))
-        return _Estimate(est.scale, est.offset_m, est.confidence * decay, est.t_s, confirmed=est.confirmed)
+        return _Estimate(est.scale, est.offset_m, est.confidence * decay, est.t_s, fits=est.fits,
+                         confirmed=est.confirmed)
 
     def _reads_farther(self, est: _Estimate) -> bool:
         """Would applying ``est`` put any depth in the camera's range farther than measured?
@@ -739,7 +744,7 @@ class ScaleFusion:
             return np.abs(z - z_pred) <= tol    # NaN compares False: unknown is never "ground"
 
     def _finish(self, frame: DepthFrame, est: _Estimate | None, state: str, reason: str, mask: np.ndarray,
-                raw: _Raw | None, inliers: int) -> FusionResult:
+                raw: _Raw | None, inliers: int, nearer_only: bool = False) -> FusionResult:
         self.counts[state] += 1
         raw_scale = raw.scale if raw is not None else None
         if est is None:
@@ -748,6 +753,8 @@ class ScaleFusion:
         with np.errstate(invalid="ignore"):
             # inf stays inf, NaN stays NaN; finite values are corrected.
             out = ((depth - np.float32(est.offset_m)) / np.float32(est.scale)).astype(np.float32)
+        if nearer_only:
+            np.minimum(out, depth, out=out)           # NaN stays NaN
         inf = np.isinf(depth)
         out[inf] = depth[inf]
         out[np.isfinite(out) & (out <= 0)] = -np.inf   # below the offset: closer than measurable

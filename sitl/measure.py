@@ -2,7 +2,7 @@
 
     python -m sitl.measure fps        # frames per second at 640x360 (median of repeats)
     python -m sitl.measure zed        # statistics of the real ZED 2i sample vs simulated depth
-    python -m sitl.measure wall       # approach-wall stopping distances at 0.3, 3, 30 lux
+    python -m sitl.measure wall       # approach-wall stopping distances at 0.1, 0.3, 3, 30 lux [--camera uvc]
     python -m sitl.measure fusion     # laser-scale fusion vs a camera scaled 10-20 % wrong (docs/hardware.md)
     python -m sitl.measure floor      # what any ground-referenced scale correction inherits from the camera
     python -m sitl.measure all --json OUT
@@ -171,15 +171,19 @@ def measure_zed(lux_levels=(300.0, 3.0, 0.3), seed: int = 0) -> dict:
     return out
 
 
-def measure_wall(lux_levels=(0.1, 0.3, 3.0, 30.0), autopilot: str = "ardupilot", seed: int = 0) -> list[dict]:
+def measure_wall(lux_levels=(0.1, 0.3, 3.0, 30.0), autopilot: str = "ardupilot", seed: int = 0,
+                 camera: str = "zed") -> list[dict]:
+    """approach-wall, enhancer off; ``camera`` 'zed' = the SDK-model depth, 'uvc' = the companion's matcher."""
+    from companion.config import Config, replace
     from .scenarios import run_scenario
+    cfg = replace(Config(), camera={"sim_matcher": camera})
     keep = ("light_lux", "autopilot", "min_target_clearance_m", "final_target_clearance_m", "min_clearance_m",
             "final_speed_mps", "collided", "stopped", "distance_travelled_m",
             "violation_count", "mean_valid_depth_fraction", "frames", "wall_time_s", "margin_m")
     rows = []
     for lux in lux_levels:
-        o = run_scenario("approach-wall", light_lux=lux, enhancer="none", autopilot=autopilot, seed=seed)
-        rows.append({k: o[k] for k in keep})
+        o = run_scenario("approach-wall", light_lux=lux, enhancer="none", autopilot=autopilot, seed=seed, cfg=cfg)
+        rows.append({"camera": camera, **{k: o[k] for k in keep}})
     return rows
 
 
@@ -351,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--autopilot", default="ardupilot", choices=("ardupilot", "px4"))
     ap.add_argument("--camera", action="append", choices=CAMERA_PATHS,
-                    help="fusion, floor: camera path(s) to measure (default: both)")
+                    help="fusion, floor: camera path(s) to measure (default: both); wall: one (default zed)")
     a = ap.parse_args(argv)
     res: dict = {}
     if a.what in ("fps", "all"):
@@ -359,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.what in ("zed", "all"):
         res["zed"] = measure_zed()
     if a.what in ("wall", "all"):
-        res["wall"] = measure_wall(autopilot=a.autopilot)
+        res["wall"] = measure_wall(autopilot=a.autopilot, camera=(a.camera or ["zed"])[0])
     if a.what in ("fusion", "all"):
         res["fusion"] = measure_fusion(cameras=tuple(a.camera or CAMERA_PATHS))
     if a.what in ("floor", "all"):

@@ -292,8 +292,7 @@ def test_a_near_wall_does_not_pull_the_scale(scale):
         res = fusion.update(DepthFrame(0.1 * i, cam, HALF, mount, "test", i),
                             RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
                             Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
-        # A first fit that would move depth farther (scale < 1) is not applied yet (confidence 0).
-        assert res.state == ("fused" if scale > 1 else "unfused"), res.reason
+        assert res.state == "fused"
         assert abs(res.raw_scale / scale - 1.0) < 0.02, (i, res.raw_scale)
     # The test itself: scale-invariant, the wall flat, the floor not.
     a = _too_flat_for_ground(z.astype(np.float64), floor_only.astype(np.float64), k=6)
@@ -424,9 +423,9 @@ def test_a_ground_barely_measured_is_not_calibrated_against():
 
 def test_a_correction_toward_farther_depth_waits_until_confident_one_toward_nearer_does_not():
     """At 1 lux the first fits of a dim ground (mismatches reading short) put the scale 5 % low at
-    confidence 0, and applying them reported the wall 5 % farther (docs/hardware.md). A camera reading
-    near is left uncorrected -- the safe side -- until the filter is confident; one reading far is
-    corrected from its first frame."""
+    confidence 0, and applying them reported the wall 5 % farther (docs/hardware.md). Until the
+    filter is confident a correction only brings depth nearer: a camera reading near is left as
+    measured -- the safe side -- and one reading far is corrected from its first frame."""
     rcfg = RangefinderConfig()
     mount = Mount(pitch_deg=-10.0, x_m=0.1)
     alt, roll, pitch = 2.0, 0.0, 0.0
@@ -443,16 +442,23 @@ def test_a_correction_toward_farther_depth_waits_until_confident_one_toward_near
                                      RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
                                      Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
 
-    far = [res for _, res in frames(1.2, 3)]
-    assert all(res.state == "fused" and res.scale == pytest.approx(1.2, abs=0.03) for res in far)
+    far = list(frames(1.2, 3))
+    for cam, res in far:
+        assert res.state == "fused" and res.scale == pytest.approx(1.2, abs=0.03)
+        ok = np.isfinite(cam) & (cam > 1.0)
+        assert np.all(res.frame.depth_m[ok] < cam[ok])                      # corrected, nearer
     near = list(frames(0.85, 12))
-    waiting = [res for _, res in near if res.state == "unfused"]
-    assert 1 <= len(waiting) <= 8
-    for cam, res in near[:len(waiting)]:
-        assert res.state == "unfused" and "acquiring" in res.reason and res.scale == 1.0
-        assert np.array_equal(res.frame.depth_m, cam, equal_nan=True)     # as measured: never farther
-    assert all(res.state == "fused" and res.scale == pytest.approx(0.85, abs=0.02)
-               for _, res in near[len(waiting):])
+    waiting = next(i for i, (_, res) in enumerate(near) if "acquiring" not in res.reason)
+    assert 1 <= waiting <= 8
+    assert all(res.state == "fused" for _, res in near)
+    for cam, res in near[:waiting]:
+        ok = np.isfinite(cam)
+        assert not np.any(res.frame.depth_m[ok] > cam[ok])                  # never farther than measured
+        assert np.median(res.frame.depth_m[ok] / cam[ok]) == pytest.approx(1.0, abs=1e-3)
+    for cam, res in near[waiting:]:
+        assert "acquiring" not in res.reason and res.scale == pytest.approx(0.85, abs=0.02)
+        ok = np.isfinite(cam) & (z < 10.0)
+        assert np.median(res.frame.depth_m[ok] / z[ok]) == pytest.approx(1.0, abs=0.02)
 
 
 # --- health and fall-backs ------------------------------------------------------------------------

@@ -24,15 +24,14 @@ def test_good_light_within_2_percent_from_the_first_frames(scale, offset_m):
     """A camera reading far is corrected from the first frame. One reading near is left as measured
     (the safe side) until the estimate is confident, a few frames, then corrected."""
     results = fly(scale, offset_m, lux=300.0)
-    waiting = 0 if scale > 1 else next(i for i, (res, _, _) in enumerate(results) if res.state == "fused")
-    assert waiting <= 6                                          # 0.4 s at 15 frames/s
+    waiting = next(i for i, (res, _, _) in enumerate(results) if "acquiring" not in res.reason)
+    assert waiting <= 6 and (waiting == 0 or scale < 1)          # 0.4 s at 15 frames/s
     for i, (res, cam, truth) in enumerate(results):
+        assert res.state == "fused"
         assert abs(ratio(cam, truth) - 1.0) > 0.1
-        if i < waiting:
-            assert res.state == "unfused" and "acquiring" in res.reason
-            assert np.array_equal(res.frame.depth_m, cam, equal_nan=True)
+        if i < waiting:       # never farther than measured: as measured, to a fraction of a per cent
+            assert abs(ratio(res.frame.depth_m, cam) - 1.0) < 0.005, i
         else:
-            assert res.state == "fused"
             assert abs(ratio(res.frame.depth_m, truth) - 1.0) < 0.02, i
 
 
