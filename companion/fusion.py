@@ -678,7 +678,6 @@ class ScaleFusion:
             cov = np.linalg.inv(info)
             self._est = _Estimate(float(x[0]), float(np.clip(x[1], -MAX_OFFSET_M, MAX_OFFSET_M)), 0.0, now_s, cov)
             self._est.confidence = _confidence(self._est.var_scale)
-            self._est.confirmed = False          # one fit is never enough (CONFIRM_FITS)
             return "fused", "laser fresh"
         # Random-walk process noise sized so that at the nominal noise the steady gain is dt / tau,
         # i.e. the filter behaves like a first-order lag with time constant fusion.smoothing_s.

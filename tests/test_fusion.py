@@ -131,6 +131,23 @@ def run_flight(scale, offset_m, *, seconds=3.0, fps=30.0, laser_hz=50.0, mount=M
     return out
 
 
+def hover_update(fusion: ScaleFusion, cam: np.ndarray, t_s: float, seq: int, range_m: float,
+                 rcfg: RangefinderConfig, mount: Mount, roll: float = 0.0, pitch: float = 0.0,
+                 intr: Intrinsics = HALF) -> "FusionResult":
+    """One frame of a hovering camera: depth ``cam`` at ``t_s``, the laser reading ``range_m`` then."""
+    return fusion.update(DepthFrame(t_s, cam, intr, mount, "test", seq),
+                         RangeSample(t_s, int(round(range_m * 100)), rcfg.min_cm, rcfg.max_cm),
+                         Attitude(t_s, roll, pitch), t_s + 0.01)
+
+
+def level_floor_at_2m():
+    """(rangefinder config, mount, true depth, laser range): camera 2 m up over an endless floor."""
+    rcfg = RangefinderConfig()
+    mount = Mount(pitch_deg=-10.0, x_m=0.1)
+    world = World(1e6, [])
+    return rcfg, mount, true_depth(world, HALF, mount, 2.0, 0.0, 0.0), laser_range_m(world, rcfg, 2.0, 0.0, 0.0)
+
+
 def time_to_within(results, limit=0.02) -> float:
     """First time after which the fused scale error stays within ``limit``."""
     t_ok = math.inf
@@ -289,9 +306,7 @@ def test_a_near_wall_does_not_pull_the_scale(scale):
     for i in range(5):
         fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())   # a fresh estimate from each frame
         cam = camera_depth(z, scale, 0.0, rng, intr=HALF)
-        res = fusion.update(DepthFrame(0.1 * i, cam, HALF, mount, "test", i),
-                            RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
-                            Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
+        res = hover_update(fusion, cam, 0.1 * i, i, r, rcfg, mount, roll, pitch)
         assert res.state == "fused"
         assert abs(res.raw_scale / scale - 1.0) < 0.02, (i, res.raw_scale)
     # The test itself: scale-invariant, the wall flat, the floor not.
@@ -324,10 +339,8 @@ def test_the_estimate_does_not_depend_on_the_scale_it_corrects(scale):
     for k in (1.0, scale):
         fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
         for i in range(6):      # the same frame again until the estimate is confident (and applied)
-            res = fusion.update(DepthFrame(0.1 * i, (cam * np.float32(k)).astype(np.float32), HALF, mount,
-                                           "test", i),
-                                RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
-                                Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
+            res = hover_update(fusion, (cam * np.float32(k)).astype(np.float32), 0.1 * i, i, r, rcfg, mount,
+                               roll, pitch)
         assert res.state == "fused"
         out.append(res)
     assert out[1].raw_scale / out[0].raw_scale == pytest.approx(scale, rel=2e-3)
@@ -349,9 +362,7 @@ def test_a_wall_close_ahead_is_not_fitted_as_ground_in_the_bottom_rows():
     r = laser_range_m(world, rcfg, alt, roll, pitch)
     fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
     for i in range(10):
-        res = fusion.update(DepthFrame(0.05 * i, cam, intr, mount, "test", i),
-                            RangeSample(0.05 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
-                            Attitude(0.05 * i, roll, pitch), 0.05 * i + 0.01)
+        res = hover_update(fusion, cam, 0.05 * i, i, r, rcfg, mount, roll, pitch, intr)
         wall = np.isfinite(z) & (z < 1.49)
         if res.state in ("fused", "holding"):
             assert abs(res.scale - 1.0) < 0.05, (i, res.scale, res.offset_m)
@@ -401,19 +412,11 @@ def test_a_ground_barely_measured_is_not_calibrated_against():
     """At 0.3 lux a few tenths of a per cent of the ground has depth, and those are mismatches that read
     short: fitted, they moved the scale toward 0.9 and the wall farther, for about a second before the
     scatter gate tripped (docs/simulation.md). Under 1 % of the near ground measured: no fit, by name."""
-    rcfg = RangefinderConfig()
-    mount = Mount(pitch_deg=-10.0, x_m=0.1)
-    alt, roll, pitch = 2.0, 0.0, 0.0
-    world = World(1e6, [])
-    z = true_depth(world, HALF, mount, alt, roll, pitch)
-    r = laser_range_m(world, rcfg, alt, roll, pitch)
+    rcfg, mount, z, r = level_floor_at_2m()
 
     def first_fit(holes: float) -> "FusionResult":
         cam = camera_depth(0.9 * z, 1.0, 0.0, np.random.default_rng(8), holes=holes, intr=HALF)
-        fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
-        return fusion.update(DepthFrame(0.0, cam, HALF, mount, "test", 0),
-                             RangeSample(0.0, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
-                             Attitude(0.0, roll, pitch), 0.01)
+        return hover_update(ScaleFusion(FusionConfig(), rcfg, CameraConfig()), cam, 0.0, 0, r, rcfg, mount)
 
     dark = first_fit(0.997)                  # ~0.3 % measured: still far more than MIN_GROUND_PX pixels
     assert dark.raw_scale is None and dark.state == "unfused" and "barely measured" in dark.reason
@@ -426,21 +429,14 @@ def test_a_correction_toward_farther_depth_waits_until_confident_one_toward_near
     confidence 0, and applying them reported the wall 5 % farther (docs/hardware.md). Until the
     filter is confident a correction only brings depth nearer: a camera reading near is left as
     measured -- the safe side -- and one reading far is corrected from its first frame."""
-    rcfg = RangefinderConfig()
-    mount = Mount(pitch_deg=-10.0, x_m=0.1)
-    alt, roll, pitch = 2.0, 0.0, 0.0
-    world = World(1e6, [])
-    z = true_depth(world, HALF, mount, alt, roll, pitch)
-    r = laser_range_m(world, rcfg, alt, roll, pitch)
+    rcfg, mount, z, r = level_floor_at_2m()
 
     def frames(scale: float, n: int):
         fusion = ScaleFusion(FusionConfig(), rcfg, CameraConfig())
         rng = np.random.default_rng(5)
         for i in range(n):
             cam = camera_depth(z, scale, 0.0, rng, intr=HALF)
-            yield cam, fusion.update(DepthFrame(0.1 * i, cam, HALF, mount, "test", i),
-                                     RangeSample(0.1 * i, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
-                                     Attitude(0.1 * i, roll, pitch), 0.1 * i + 0.01)
+            yield cam, hover_update(fusion, cam, 0.1 * i, i, r, rcfg, mount)
 
     far = list(frames(1.2, 3))
     for cam, res in far:
