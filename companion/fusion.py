@@ -66,7 +66,6 @@ roll applied in that order; vehicle attitude aerospace roll/pitch (yaw is irrele
 from __future__ import annotations
 
 import math
-import warnings
 from collections import deque
 from dataclasses import dataclass
 
@@ -132,12 +131,17 @@ def ground_plane_camera(range_m: float, roll_rad: float, pitch_rad: float, laser
     return r_bc.T @ n_b, float(n_b @ hit_b - n_b @ cam_b)
 
 
-def predicted_ground_depth(n_cam: np.ndarray, d_m: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
-    """Z of the plane ``n . X = d`` along normalised rays ``(xn, yn, 1)``; NaN where a ray misses it."""
-    denom = n_cam[0] * xn + n_cam[1] * yn + n_cam[2]
+def predicted_ground_depth(n_cam: np.ndarray, d_m: float, xn: np.ndarray, yn: np.ndarray,
+                           out: np.ndarray | None = None) -> np.ndarray:
+    """Z of the plane ``n . X = d`` along normalised rays ``(xn, yn, 1)``; NaN where a ray misses it.
+    ``out``: an optional float32 array of the result's shape to write into (the per-frame full image)."""
+    denom = np.add(n_cam[0] * xn, n_cam[1] * yn)          # float64, as (n0 x + n1 y) + n2 always was
+    denom += n_cam[2]
+    z = np.empty(denom.shape, np.float32) if out is None else out
+    np.copyto(z, denom, casting="same_kind")
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.float32(d_m) / denom.astype(np.float32)
-    z[~(denom > 1e-6)] = np.nan
+        np.divide(np.float32(d_m), z, out=z)
+    np.copyto(z, np.float32(np.nan), where=denom <= 1e-6)  # NaN denominators gave NaN already
     return z
 
 
@@ -173,9 +177,7 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     g_p = lp[2 * k:] - lp[:-2 * k]
     # A 3-column median steadies the noisy low-light measurement.
     padded = np.pad(g_m, ((0, 0), (1, 1)), mode="edge")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)      # all-NaN windows stay NaN
-        g_m = np.nanmedian(np.stack([padded[:, :-2], padded[:, 1:-1], padded[:, 2:]]), axis=0)
+    g_m = _nanmedian3(padded[:, :-2], padded[:, 1:-1], padded[:, 2:])
     # Where a hole at r - k or r + k left no difference, the medians of the 3x3 neighbourhoods there
     # bridge it. Untested counted as ground: at 3 lux, 3 m from the yard's wall, the bricks' dark mortar
     # rows left every fourth row of the wall untested, and half the "ground" fitted was wall (raw scale
@@ -183,7 +185,10 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     # selectively and moved the 3-lux fits by 1-3 % (measured on the 52 fusion flights).
     gap = ~np.isfinite(g_m)
     if gap.any():
-        lm_s = _nanmedian3x3(lm)
+        need = np.zeros(lm.shape, dtype=bool)     # the rows r - k and r + k of each gap
+        need[:-2 * k] |= gap
+        need[2 * k:] |= gap
+        lm_s = _nanmedian3x3(lm, need)
         g_m = np.where(gap, lm_s[2 * k:] - lm_s[:-2 * k], g_m)
     with np.errstate(invalid="ignore", divide="ignore"):
         flat[k:-k] = np.isfinite(g_m) & np.isfinite(g_p) & (np.abs(g_p) > 0.02) & (g_m / g_p < 0.5)
@@ -195,16 +200,35 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     return flat
 
 
-def _nanmedian3x3(a: np.ndarray) -> np.ndarray:
-    """Median of the finite values in each pixel's 3x3 neighbourhood (NaN where there are none).
-    A sort along the stacked neighbours: np.nanmedian costs four times as much here."""
-    p = np.pad(a, 1, mode="constant", constant_values=np.nan)
+def _nanmedian3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """np.nanmedian of three arrays element by element (NaN where all three are): the median of
+    three, or the mean of the two or the one that are not NaN. np.nanmedian takes 20x as long."""
+    na, nb, nc = np.isnan(a), np.isnan(b), np.isnan(c)
+    nan_count = na.view(np.uint8) + nb.view(np.uint8) + nc.view(np.uint8)
+    with np.errstate(invalid="ignore"):                    # inf - inf: NaN, as np.nanmedian gives
+        med = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
+        total = np.where(na, 0.0, a) + np.where(nb, 0.0, b) + np.where(nc, 0.0, c)   # the NaNs as 0
+    total[nan_count == 1] *= 0.5
+    total[nan_count == 3] = np.nan
+    return np.where(nan_count == 0, med, total)
+
+
+def _nanmedian3x3(a: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
+    """Median of the finite values in each pixel's 3x3 neighbourhood of ``a`` (finite or NaN; NaN where
+    there are none), computed only where ``where`` is True (NaN elsewhere). A sort of the nine neighbours: np.nanmedian
+    costs four times as much here."""
     h, w = a.shape
-    st = np.sort(np.stack([p[i:i + h, j:j + w] for i in range(3) for j in range(3)]), axis=0)  # NaN last
-    n = np.count_nonzero(np.isfinite(st), axis=0)
-    lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[None], 0)[0]
-    hi = np.take_along_axis(st, (n // 2)[None], 0)[0]
-    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
+    p = np.pad(a, 1, mode="constant", constant_values=np.nan).ravel()
+    idx = np.flatnonzero(where) if where is not None else np.arange(h * w)
+    centre = (idx // w + 1) * (w + 2) + idx % w + 1          # the pixel in the padded image
+    offsets = np.array([i * (w + 2) + j for i in (-1, 0, 1) for j in (-1, 0, 1)])
+    st = np.sort(p[centre[:, None] + offsets[None, :]], axis=1)   # NaN last
+    n = np.count_nonzero(np.isfinite(st), axis=1)
+    lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[:, None], 1)[:, 0]
+    hi = np.take_along_axis(st, (n // 2)[:, None], 1)[:, 0]
+    out = np.full(h * w, np.nan, dtype=a.dtype)
+    out[idx] = np.where(n > 0, 0.5 * (lo + hi), np.nan)
+    return out.reshape(h, w)
 
 
 def near_field_m(nearest_m: float) -> float:
@@ -362,6 +386,7 @@ class ScaleFusion:
         self.counts = {s: 0 for s in STATES}
         self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame
         self._ground_problem: str | None = None     # why the last frame had no ground fit, if not "not in view"
+        self._scratch_bufs: list[np.ndarray] | None = None
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
@@ -403,7 +428,7 @@ class ScaleFusion:
                     hit_c = laser_hit_camera(range_m, self.laser_pos_b, frame.mount)
                     xn, yn = self._normalised_rays(intr, h, w)
                     raw, (n_cam, d_m) = self._fit_ground(depth, xn, yn, n_cam, d_m, hit_c)
-                    z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn)
+                    z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn, out=self._scratch((h, w))[3])
             else:
                 raw = self._fit_forward(depth, frame.mount, intr, range_m)
             if raw is None:
@@ -733,14 +758,32 @@ class ScaleFusion:
         (Z - offset) / scale - Z is linear in Z, so the two ends of the range decide."""
         return any((z - est.offset_m) / est.scale > z * (1.0 + 1e-6) for z in (self.min_depth_m, self.max_depth_m))
 
+    def _scratch(self, shape: tuple[int, int]) -> list[np.ndarray]:
+        """Four float32 images reused from frame to frame: the predicted ground and the mask's passes."""
+        if self._scratch_bufs is None or self._scratch_bufs[0].shape != shape:
+            self._scratch_bufs = [np.empty(shape, np.float32) for _ in range(4)]
+        return self._scratch_bufs
+
     def _ground_mask(self, depth: np.ndarray, z_pred: np.ndarray, est: _Estimate | None) -> np.ndarray:
+        """|corrected depth - z_pred| <= 0.05 + 0.04 z_pred + 0.004 z_pred^2 (+ max_scale_error z_pred while
+        uncorrected: the scale error itself widens the band). NaN compares False: unknown is never
+        "ground". Written as in-place passes over ``_scratch``, in the order the expression evaluates."""
         scale, offset = (est.scale, est.offset_m) if est is not None else (1.0, 0.0)
+        dev, tol, term, _ = self._scratch(depth.shape)
         with np.errstate(invalid="ignore"):
-            z = (depth - np.float32(offset)) / np.float32(scale)
-            tol = np.float32(0.05) + np.float32(0.04) * z_pred + np.float32(0.004) * z_pred * z_pred
-            if est is None:   # uncorrected: the scale error itself widens the band
-                tol = tol + np.float32(self.cfg.max_scale_error) * z_pred
-            return np.abs(z - z_pred) <= tol    # NaN compares False: unknown is never "ground"
+            np.subtract(depth, np.float32(offset), out=dev)
+            np.divide(dev, np.float32(scale), out=dev)
+            np.subtract(dev, z_pred, out=dev)
+            np.abs(dev, out=dev)
+            np.multiply(z_pred, np.float32(0.04), out=tol)
+            np.add(tol, np.float32(0.05), out=tol)
+            np.multiply(z_pred, np.float32(0.004), out=term)
+            np.multiply(term, z_pred, out=term)
+            np.add(tol, term, out=tol)
+            if est is None:
+                np.multiply(z_pred, np.float32(self.cfg.max_scale_error), out=term)
+                np.add(tol, term, out=tol)
+            return np.less_equal(dev, tol)
 
     def _finish(self, frame: DepthFrame, est: _Estimate | None, state: str, reason: str, mask: np.ndarray,
                 raw: _Raw | None, inliers: int, nearer_only: bool = False) -> FusionResult:
@@ -751,12 +794,12 @@ class ScaleFusion:
         depth = np.asarray(frame.depth_m, dtype=np.float32)
         with np.errstate(invalid="ignore"):
             # inf stays inf, NaN stays NaN; finite values are corrected.
-            out = ((depth - np.float32(est.offset_m)) / np.float32(est.scale)).astype(np.float32)
-        if nearer_only:
-            np.minimum(out, depth, out=out)           # NaN stays NaN
-        inf = np.isinf(depth)
-        out[inf] = depth[inf]
-        out[np.isfinite(out) & (out <= 0)] = -np.inf   # below the offset: closer than measurable
+            out = np.subtract(depth, np.float32(est.offset_m))
+            np.divide(out, np.float32(est.scale), out=out)
+            if nearer_only:
+                np.minimum(out, depth, out=out)           # NaN stays NaN
+            np.copyto(out, depth, where=np.isinf(depth))
+            np.copyto(out, np.float32(-np.inf), where=out <= 0)   # below the offset: closer than measurable
         return FusionResult(frame.with_depth(out), est.scale, float(est.confidence), state, mask,
                             est.offset_m, reason, raw_scale, inliers)
 

@@ -583,3 +583,82 @@ def test_dropouts_and_nan_never_crash_never_worse_than_unfused(scale, faults, na
             fused_err = abs(float(np.median(out[ok] / z[ok])) - 1.0)
             raw_err = abs(float(np.median(cam[ok] / z[ok])) - 1.0)
             assert fused_err <= raw_err + 0.01, (fault, res.state, res.scale)
+
+
+# --- the fast helpers against their plain definitions --------------------------------------------
+def _with_nan_and_inf(rng, shape, nan_frac):
+    a = rng.normal(0.0, 1.0, shape)
+    a[rng.random(shape) < nan_frac] = np.nan
+    a[rng.random(shape) < 0.02] = np.inf
+    a[rng.random(shape) < 0.02] = -np.inf
+    return a
+
+
+@pytest.mark.parametrize("nan_frac", [0.0, 0.3, 0.7, 1.0])
+def test_median_of_three_is_numpys_nanmedian(nan_frac):
+    import warnings
+    from companion.fusion import _nanmedian3
+    rng = np.random.default_rng(int(10 * nan_frac))
+    a, b, c = (_with_nan_and_inf(rng, (40, 50), nan_frac) for _ in range(3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)          # all-NaN triples
+        want = np.nanmedian(np.stack([a, b, c]), axis=0)
+    assert np.array_equal(_nanmedian3(a, b, c), want, equal_nan=True)
+
+
+@pytest.mark.parametrize("nan_frac", [0.0, 0.4, 0.9])
+def test_nanmedian3x3_only_where_asked_is_the_neighbourhood_median(nan_frac):
+    from companion.fusion import _nanmedian3x3
+    rng = np.random.default_rng(3)
+    a = rng.normal(0.0, 1.0, (17, 23))                     # log depth: finite or NaN, never +-inf
+    a[rng.random(a.shape) < nan_frac] = np.nan
+    where = rng.random(a.shape) < 0.4
+    padded = np.pad(a, 1, constant_values=np.nan)
+    want = np.full(a.shape, np.nan)
+    for v, u in zip(*np.nonzero(where)):
+        window = padded[v:v + 3, u:u + 3]
+        finite = window[np.isfinite(window)]
+        if finite.size:
+            want[v, u] = np.median(finite)
+    assert np.array_equal(_nanmedian3x3(a, where), want, equal_nan=True)
+    assert np.array_equal(_nanmedian3x3(a)[where], want[where], equal_nan=True)
+
+
+def test_predicted_ground_depth_into_a_buffer_is_the_plain_formula():
+    n = np.array([0.05, -0.93, 0.36])
+    n /= np.linalg.norm(n)
+    xn = ((np.arange(640, dtype=np.float32) - INTR.cx) / INTR.fx)[None, :]
+    yn = ((np.arange(360, dtype=np.float32) - INTR.cy) / INTR.fy)[:, None]
+    denom = n[0] * xn + n[1] * yn + n[2]
+    with np.errstate(divide="ignore"):
+        want = np.float32(1.7) / denom.astype(np.float32)
+    want[~(denom > 1e-6)] = np.nan
+    buf = np.full((360, 640), 123.0, np.float32)
+    got = predicted_ground_depth(n, 1.7, xn, yn, out=buf)
+    assert got is buf and np.array_equal(got, want, equal_nan=True)
+    assert np.isnan(got).sum() > 1000 and np.isfinite(got).sum() > 1000       # the horizon is in view
+    assert np.array_equal(predicted_ground_depth(n, 1.7, xn, yn), want, equal_nan=True)
+
+
+@pytest.mark.parametrize("corrected", [True, False])
+def test_ground_mask_is_the_tolerance_band_written_out(corrected):
+    from companion import fusion as fusion_mod
+    rng = np.random.default_rng(7)
+    z_pred = rng.uniform(0.5, 15.0, (360, 640)).astype(np.float32)
+    z_pred[rng.random(z_pred.shape) < 0.1] = np.nan
+    depth = (z_pred * rng.uniform(0.8, 1.25, z_pred.shape)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    depth[rng.random(depth.shape) < 0.01] = np.inf
+    f = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    est = fusion_mod._Estimate(scale=1.1, offset_m=0.03, confidence=0.8, t_s=0.0) if corrected else None
+    scale, offset = (1.1, 0.03) if corrected else (1.0, 0.0)
+    with np.errstate(invalid="ignore"):
+        z = (depth - np.float32(offset)) / np.float32(scale)
+        tol = np.float32(0.05) + np.float32(0.04) * z_pred + np.float32(0.004) * z_pred * z_pred
+        if not corrected:
+            tol = tol + np.float32(FusionConfig().max_scale_error) * z_pred
+        want = np.abs(z - z_pred) <= tol
+    for _ in range(2):                                     # the second call reuses the scratch images
+        got = f._ground_mask(depth, z_pred, est)
+        assert np.array_equal(got, want)
+    assert 0.2 < want.mean() < 0.9
