@@ -46,7 +46,9 @@ per-element minimum in whole centimetres and the point count in one pass.
 from __future__ import annotations
 
 import math
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -198,22 +200,29 @@ class _Tables:
 _BLOCK_ROWS = 90           # rows per block: a block's temporaries fit a 2 MB L2 cache
 
 
+class _Scratch:
+    """One thread's temporaries for a block of rows: small enough to stay in the CPU cache across the
+    dozen passes over a block."""
+
+    def __init__(self, blk: tuple[int, int]):
+        f32 = lambda: np.empty(blk, np.float32)            # noqa: E731
+        self.fa, self.fb, self.fc, self.fd = f32(), f32(), f32(), f32()
+        self.take, self.u8 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
+        self.r_floor = np.full(blk, np.finfo(np.float32).tiny, np.float32)   # range > 0
+
+
 class _Workspace:
     """Scratch arrays for one image size, reused every frame.
 
-    The image is processed in blocks of rows so that every temporary of a
-    block stays in the CPU cache across the dozen passes over it, and nothing
-    is allocated per frame (a fresh 1 MB array costs a page fault per 4 KiB).
-    Guarded by ``_LOCK``.
+    The image is processed in blocks of rows, and its two halves by two threads (``_PARTS``), each
+    with its own block temporaries; nothing is allocated per frame (a fresh 1 MB array costs a page
+    fault per 4 KiB). Guarded by ``_LOCK``.
     """
 
     def __init__(self, shape: tuple[int, int]):
         self.shape = shape
         blk = (min(_BLOCK_ROWS, shape[0]), shape[1])
-        f32 = lambda: np.empty(blk, np.float32)            # noqa: E731
-        self.fa, self.fb, self.fc, self.fd = f32(), f32(), f32(), f32()
-        self.take, self.u8 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
-        self.r_floor = np.full(blk, np.finfo(np.float32).tiny, np.float32)   # range > 0
+        self.parts = [_Scratch(blk) for _ in range(_PARTS)]
         self.keys = np.empty(shape, np.float32)
         self.keys64 = np.empty(shape, np.intp)
         self.spare: list[_Tables] = []                     # evicted tables, buffers to reuse
@@ -223,6 +232,20 @@ class _Workspace:
             t = self.spare.pop()
             return _Tables(t.base, t.k100, t.r_band, nbins)
         return _Tables(*(np.empty(self.shape, np.float32) for _ in range(3)), nbins)
+
+
+# Two threads, each on half the rows: OpenCV and np.bincount release the GIL, so the second core
+# halves the time (a 640x360 frame: 2.4 -> ~1.3 ms on the 2-core AMD host). Small images stay on one.
+_PARTS = 2 if (os.cpu_count() or 1) >= 2 else 1
+_PARALLEL_MIN_PX = 65536
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=_PARTS - 1, thread_name_prefix="geometry")
+    return _POOL
 
 
 _LOCK = threading.Lock()
@@ -277,7 +300,7 @@ class _TableBuilder:
         self.px4 = layout.kind == "px4"
         self.nbins, self.lo_cm = nbins, cfg.min_distance_cm
 
-    def block(self, w: _Workspace, r0: int, r1: int, t: _Tables) -> None:
+    def block(self, w: _Scratch, r0: int, r1: int, t: _Tables) -> None:
         n = r1 - r0
         k100, r_band, base = t.k100[r0:r1], t.r_band[r0:r1], t.base[r0:r1]
         x100 = _outer(self.x[0][r0:r1], self.x[1], w.fa[:n])
@@ -315,6 +338,42 @@ def _check_inputs(depth_m: np.ndarray, intr: Intrinsics, exclude_mask) -> np.nda
         if exclude_mask.dtype != np.bool_:
             raise SourceError(f"exclude_mask dtype {exclude_mask.dtype}: expected bool")
     return np.ascontiguousarray(depth_m, dtype=np.float32)
+
+
+def _rows_histogram(w: _Workspace, sc: _Scratch, t: _Tables, builder: "_TableBuilder | None", z: np.ndarray,
+                    excl: np.ndarray | None, row0: int, row1: int, lo_cm: int, hi_cm: int) -> np.ndarray:
+    """The (element, cm) histogram of rows row0..row1 (building their tables first if ``builder``)."""
+    for r0 in range(row0, row1, _BLOCK_ROWS):
+        r1 = min(r0 + _BLOCK_ROWS, row1)
+        n = r1 - r0
+        if builder is not None:
+            builder.block(sc, r0, r1, t)
+        zb = z[r0:r1]
+        # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails
+        # every comparison, so invalid pixels drop out without a separate mask.
+        r_cm = cv2.multiply(zb, t.k100[r0:r1], dst=sc.fd[:n])          # horizontal range, cm
+        # Ranges beyond max (and +inf) become max + 1 first: such a point is taken
+        # (as free evidence) exactly when its ray is still in the band at max + 1, so
+        # a ray that can prove free space turns into an obstacle, never into nothing,
+        # when its depth shortens (monotone by construction). cv2.min (3x numpy's speed)
+        # may turn NaN into max + 1 (SIMD min's operand order is the platform's), so NaN
+        # pixels are dropped by their own mask, never by the clamp.
+        cv2.min(r_cm, float(hi_cm + 1), dst=r_cm)
+        take = cv2.inRange(r_cm, sc.r_floor[:n], t.r_band[r0:r1], dst=sc.take[:n])  # 0 < r <= limit
+        cv2.bitwise_and(take, cv2.compare(zb, zb, cv2.CMP_EQ, dst=sc.u8[:n]), dst=take)  # not NaN
+        too_close = cv2.compare(zb, -math.inf, cv2.CMP_EQ, dst=sc.u8[:n])  # -inf, at its bearing
+        cv2.bitwise_or(take, too_close, dst=take)
+        if excl is not None:
+            cv2.bitwise_and(take, cv2.compare(excl[r0:r1], 0, cv2.CMP_EQ, dst=sc.u8[:n]), dst=take)
+        # Whole cm, floored toward the vehicle; too close (-inf) -> min; beyond max
+        # (and +inf) -> max + 1 = free. Keys are exact whole numbers in float32.
+        cv2.max(r_cm, float(lo_cm), dst=r_cm)     # only taken pixels count: finite or -inf here
+        np.floor(r_cm, out=r_cm)
+        keys = w.keys[r0:r1]
+        keys.fill(0.0)                                                # row 0: never counted
+        cv2.add(r_cm, t.base[r0:r1], dst=keys, mask=take)
+        np.copyto(w.keys64[r0:r1], keys, casting="unsafe")
+    return np.bincount(w.keys64[row0:row1].ravel(), minlength=_ROWS * t.nbins)
 
 
 def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mount,
@@ -358,40 +417,23 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
             builder = _TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins)
         else:
             _CACHE.move_to_end(key)
-        for r0 in range(0, z.shape[0], _BLOCK_ROWS):
-            r1 = min(r0 + _BLOCK_ROWS, z.shape[0])
-            n = r1 - r0
-            if builder is not None:
-                builder.block(w, r0, r1, t)
-            zb = z[r0:r1]
-            # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails
-            # every comparison, so invalid pixels drop out without a separate mask.
-            r_cm = cv2.multiply(zb, t.k100[r0:r1], dst=w.fd[:n])          # horizontal range, cm
-            # Ranges beyond max (and +inf) become max + 1 first: such a point is taken
-            # (as free evidence) exactly when its ray is still in the band at max + 1, so
-            # a ray that can prove free space turns into an obstacle, never into nothing,
-            # when its depth shortens (monotone by construction).
-            np.minimum(r_cm, np.float32(hi_cm + 1), out=r_cm)
-            take = cv2.inRange(r_cm, w.r_floor[:n], t.r_band[r0:r1], dst=w.take[:n])  # 0 < r <= limit
-            too_close = cv2.compare(zb, -math.inf, cv2.CMP_EQ, dst=w.u8[:n])  # -inf, at its bearing
-            cv2.bitwise_or(take, too_close, dst=take)
-            if excl is not None:
-                cv2.bitwise_and(take, cv2.compare(excl[r0:r1], 0, cv2.CMP_EQ, dst=w.u8[:n]), dst=take)
-            # Whole cm, floored toward the vehicle; too close (-inf) -> min; beyond max
-            # (and +inf) -> max + 1 = free. Keys are exact whole numbers in float32.
-            np.maximum(r_cm, np.float32(lo_cm), out=r_cm)
-            np.floor(r_cm, out=r_cm)
-            keys = w.keys[r0:r1]
-            keys.fill(0.0)                                                # row 0: never counted
-            cv2.add(r_cm, t.base[r0:r1], dst=keys, mask=take)
-            np.copyto(w.keys64[r0:r1], keys, casting="unsafe")
+        h = z.shape[0]
+        if _PARTS > 1 and z.size >= _PARALLEL_MIN_PX:
+            mid = h // 2
+            other = _pool().submit(_rows_histogram, w, w.parts[1], t, builder, z, excl, mid, h, lo_cm, hi_cm)
+            try:
+                counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, mid, lo_cm, hi_cm)
+            finally:
+                rest = other.result()      # waited for even if this half raised: the scratch is reused
+            counts += rest
+        else:
+            counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, h, lo_cm, hi_cm)
         if builder is not None:
             _CACHE[key] = t
             if len(_CACHE) > _CACHE_SIZE:
                 _, old = _CACHE.popitem(last=False)
                 if old.k100.shape == w.shape:
                     w.spare.append(old)
-        counts = np.bincount(w.keys64.ravel(), minlength=_ROWS * nbins)
     counts = counts.reshape(_ROWS, nbins)[1:COUNT + 1]
     n_points = counts.sum(axis=1)
     first = np.argmax(counts > 0, axis=1)

@@ -498,3 +498,32 @@ def test_fast_geometry_matches_the_plain_reference(seed):
         assert np.array_equal(fast == UNKNOWN, ref == UNKNOWN), (kind, fast, ref)
         assert np.array_equal(fast == FREE, ref == FREE), (kind, fast, ref)
         assert np.abs(fast.astype(np.int64) - ref).max() <= 1, (kind, fast, ref)
+
+
+def test_two_threads_on_halves_of_a_vga_frame_match_one_thread_and_the_reference(monkeypatch):
+    """640x360 runs as two halves on two threads (cv2's clamp there may turn NaN into max + 1 on some
+    platforms, so NaN is dropped by its own mask): the same values as one thread, and as the plain
+    float64 reference; a run of NaN columns stays unknown, never free."""
+    rng = np.random.default_rng(11)
+    intr = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
+    mount = Mount(pitch_deg=-5.0, x_m=0.1)
+    roll, pitch = 0.05, -0.1
+    cfg = ObstacleConfig()
+    depth = rng.uniform(0.1, 30.0, (360, 640)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    depth[rng.random(depth.shape) < 0.03] = np.inf
+    depth[rng.random(depth.shape) < 0.01] = -np.inf
+    depth[:, 300:340] = np.nan                                   # a few elements see nothing at all
+    exclude = rng.random(depth.shape) < 0.2
+    for kind in ("fov", "px4"):
+        layout = geometry.make_layout(kind, [(intr, mount)])
+        ref = reference_distances(np.where(exclude, np.nan, depth), intr, mount, roll, pitch, layout, cfg)
+        two = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg, exclude_mask=exclude)
+        monkeypatch.setattr(geometry, "_PARALLEL_MIN_PX", 10 ** 9)
+        geometry.clear_cache()
+        one = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg, exclude_mask=exclude)
+        monkeypatch.undo()
+        assert np.array_equal(two, one), kind
+        assert np.array_equal(two == UNKNOWN, ref == UNKNOWN) and np.array_equal(two == FREE, ref == FREE), kind
+        assert np.abs(two.astype(np.int64) - ref).max() <= 1, kind
+        assert (two == UNKNOWN).sum() >= 2, kind                 # the NaN columns' elements
