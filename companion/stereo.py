@@ -93,12 +93,13 @@ class StereoMatcher:
             raise SourceError(f"stereo pair must be two uint8 HxW images of one size, got "
                               f"{left_u8.dtype} {left_u8.shape} and {right_u8.dtype} {right_u8.shape}")
         raw = self._m.compute(left_u8, right_u8)          # int16, disparity x 16; < 0 = no match
-        disp = raw.astype(np.float32) * np.float32(1.0 / 16.0)
-        disp[raw < 0] = np.nan
+        disp = np.multiply(raw, np.float32(1.0 / 16.0), dtype=np.float32)
+        np.copyto(disp, np.float32(np.nan), where=raw < 0)
         # The texture test and the refinement's normalisation share the left image's local statistics.
         stats = local_mean_var(left_u8, self.p.texture_window) if self.p.texture_excess > 0 else None
         if stats is not None:              # in the dark SGBM "matches" sensor noise on flat surfaces
-            disp[~textured(left_u8, self.p.texture_window, self.p.texture_excess, stats)] = np.nan
+            np.copyto(disp, np.float32(np.nan),
+                      where=~textured(left_u8, self.p.texture_window, self.p.texture_excess, stats))
         if self.p.subpixel == "lk":
             disp = refine_subpixel(disp, left_u8, right_u8, grid=self._grid(disp.shape),
                                    left_mean_var=stats if self.p.texture_window == REFINE_NORM_PX else None)
@@ -136,11 +137,15 @@ def noise_sigma(img_u8: np.ndarray) -> float:
     if img.dtype != np.uint8:
         resp = cv2.filter2D(img.astype(np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
         return float(np.median(np.abs(resp))) * 1.4826 / 6.0
-    resp = np.abs(cv2.filter2D(img, cv2.CV_16S, _NOISE_KERNEL)[1:-1, 1:-1]).ravel()
-    n = resp.size
+    resp16 = cv2.filter2D(img, cv2.CV_16S, _NOISE_KERNEL)[1:-1, 1:-1]
+    n = resp16.size
     if n == 0:
         return 0.0
-    cum = np.cumsum(np.bincount(resp))
+    # |response| saturated at 255 in 8 bits: OpenCV's 256-bin histogram is 3x faster than np.bincount,
+    # and the clipping cannot move a median below 255 (above it, the full histogram is taken).
+    cum = np.cumsum(cv2.calcHist([cv2.convertScaleAbs(resp16)], [0], None, [256], [0, 256]).ravel())
+    if cum[-2] < n // 2 + 1:
+        cum = np.cumsum(np.bincount(np.abs(resp16).ravel()))
     lo = int(np.searchsorted(cum, (n - 1) // 2 + 1))      # value of the ((n-1)//2)-th smallest
     hi = int(np.searchsorted(cum, n // 2 + 1))            # ... and of the (n//2)-th (same when n is odd)
     return (lo + hi) / 2.0 * 1.4826 / 6.0
@@ -150,7 +155,8 @@ def local_mean_var(img_u8: np.ndarray, window: int) -> tuple[np.ndarray, np.ndar
     """(mean, variance) of the image over a window x window box, float32 HxW each."""
     f = img_u8.astype(np.float32)
     mean = cv2.boxFilter(f, -1, (window, window))
-    return mean, cv2.boxFilter(f * f, -1, (window, window)) - mean * mean
+    sq = cv2.boxFilter(np.multiply(f, f, out=f), -1, (window, window))
+    return mean, np.subtract(sq, np.multiply(mean, mean), out=sq)
 
 
 def textured(img_u8: np.ndarray, window: int = 9, excess: float = 1.0,
@@ -171,7 +177,8 @@ REFINE_INTERP = cv2.INTER_CUBIC  # linear interpolation blurs most at half-pixel
 def _normalised(img_u8: np.ndarray, size: int, mean_var=None) -> np.ndarray:
     """(I - local mean) / local std: the two cameras' gain and offset differences cancel (as in ZNCC)."""
     mean, var = mean_var or local_mean_var(img_u8, size)
-    return (img_u8.astype(np.float32) - mean) / np.sqrt(np.maximum(var, np.float32(1.0)))
+    # OpenCV's passes give numpy's values bit for bit here (var >= 1: no division by zero) at 3x the speed.
+    return cv2.divide(cv2.subtract(img_u8, mean, dtype=cv2.CV_32F), cv2.sqrt(cv2.max(var, 1.0)))
 
 
 def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarray,
@@ -199,19 +206,19 @@ def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarr
     map_x = cv2.subtract(xs, d)
     warped = cv2.remap(right, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
     g = cv2.remap(grad, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
-    g = cv2.multiply(g, ok.astype(np.float32))
+    np.copyto(g, np.float32(0.0), where=~ok)   # only matched pixels enter the sums
     size = (window_px, window_px)
     num = cv2.boxFilter(cv2.multiply(g, cv2.subtract(left, warped)), -1, size, normalize=False)
     den = cv2.boxFilter(cv2.multiply(g, g), -1, size, normalize=False)
     step = cv2.divide(num, cv2.max(den, 1e-6), scale=-1.0)
-    step[den <= 1e-6] = 0.0                   # no gradient in the window: nothing to fit
+    np.copyto(step, np.float32(0.0), where=den <= 1e-6)   # no gradient in the window: nothing to fit
     np.clip(step, -max_step_px, max_step_px, out=step)
     out = disp_px + step                      # NaN stays NaN
     # A match stays a match on the same side of zero: zero disparity (at infinity) is left alone and a
     # positive one never becomes <= 0 (which would read as "too close" or "infinitely far").
     pos = disp_px > 0
-    out[~pos & ok] = disp_px[~pos & ok]
-    out[pos] = np.maximum(out[pos], np.float32(1.0 / 16.0))
+    np.maximum(out, np.float32(1.0 / 16.0), out=out)   # NaN stays NaN; the others are restored next
+    np.copyto(out, disp_px, where=~pos & ok)
     return out
 
 
