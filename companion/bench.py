@@ -42,6 +42,7 @@ def environment() -> dict:
     import cv2
     import torch
     from .enhance.fast import cpu_has_bf16, cpu_info
+    from .realtime import allocator_state
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
@@ -52,7 +53,8 @@ def environment() -> dict:
     return {"cpu": cpu_info()[0], "cores": os.cpu_count(), "bf16_hardware": cpu_has_bf16(),
             "torch_threads": torch.get_num_threads(), "opencv_threads": cv2.getNumThreads(),
             "torch": torch.__version__, "opencv": cv2.__version__, "cuda": torch.cuda.is_available(),
-            "git_commit": commit, "git_dirty": dirty, "load_1min_start": round(os.getloadavg()[0], 2)}
+            "git_commit": commit, "git_dirty": dirty, "load_1min_start": round(os.getloadavg()[0], 2),
+            "allocator": allocator_state()}
 
 
 def rss_mb() -> float:
@@ -561,7 +563,7 @@ def table(res: dict) -> str:
     lines = [f"companion bench  {res['resolution']}  CPU {env['cpu']} ({env['cores']} cores, torch threads "
              f"{env['torch_threads']}, bf16 hardware {env['bf16_hardware']})  commit {env['git_commit']}"
              f"{' (dirty)' if env['git_dirty'] else ''}  load {env['load_1min_start']} -> {env.get('load_1min_end')}",
-             ""]
+             f"allocator: {env.get('allocator')}", ""]
     load = env["load_1min_start"]      # before the bench itself loads the CPU
     if env["cores"] and load > env["cores"] / 2:
         lines += [f"WARNING: load average {load:.1f} on {env['cores']} cores before the bench started: other "

@@ -28,6 +28,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("companion.export", "export a learned enhancer to ONNX and check it gives the same depth"),
     "dataset": ("sitl.dataset", "generate simulated low-light / ground-truth training pairs (.npz)"),
 }
+# Commands that run the per-frame path: they get the same process settings as the daemon
+# (companion/realtime.py), so the bench and the simulator measure what flies.
+FRAME_LOOP_COMMANDS = {"run", "sitl", "replay", "eval", "bench"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         full.print_help()
         return 2
+    if args.command in FRAME_LOOP_COMMANDS:
+        from .realtime import keep_freed_memory
+        keep_freed_memory()
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
     except CompanionError as exc:
