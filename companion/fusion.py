@@ -69,6 +69,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .config import CameraConfig, FusionConfig, RangefinderConfig
@@ -176,7 +177,7 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     g_m = lm[2 * k:] - lm[:-2 * k]
     g_p = lp[2 * k:] - lp[:-2 * k]
     # A 3-column median steadies the noisy low-light measurement.
-    padded = np.pad(g_m, ((0, 0), (1, 1)), mode="edge")
+    padded = np.concatenate([g_m[:, :1], g_m, g_m[:, -1:]], axis=1)     # np.pad's "edge", without its overhead
     g_m = _nanmedian3(padded[:, :-2], padded[:, 1:-1], padded[:, 2:])
     # Where a hole at r - k or r + k left no difference, the medians of the 3x3 neighbourhoods there
     # bridge it. Untested counted as ground: at 3 lux, 3 m from the yard's wall, the bricks' dark mortar
@@ -200,6 +201,19 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     return flat
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array, bit for bit (NaN if any is NaN), from one partial sort: np.median's
+    overhead was a third of the IRLS loops' time."""
+    n = x.size
+    if n == 0 or np.isnan(x).any():
+        return float(np.median(x)) if n else float("nan")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
 def _nanmedian3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """np.nanmedian of three arrays element by element (NaN where all three are): the median of
     three, or the mean of the two or the one that are not NaN. np.nanmedian takes 20x as long."""
@@ -215,11 +229,15 @@ def _nanmedian3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 def _nanmedian3x3(a: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
     """Median of the finite values in each pixel's 3x3 neighbourhood of ``a`` (finite or NaN; NaN where
-    there are none), computed only where ``where`` is True (NaN elsewhere). A sort of the nine neighbours: np.nanmedian
-    costs four times as much here."""
+    there are none), computed only where ``where`` is True (NaN elsewhere). A sort of the nine
+    neighbours: np.nanmedian costs four times as much here."""
     h, w = a.shape
-    p = np.pad(a, 1, mode="constant", constant_values=np.nan).ravel()
-    idx = np.flatnonzero(where) if where is not None else np.arange(h * w)
+    p = np.full((h + 2, w + 2), np.nan, dtype=a.dtype)
+    p[1:-1, 1:-1] = a
+    p = p.ravel()
+    # A neighbourhood without a finite value is NaN by definition: in the dark that is most of them.
+    some = cv2.dilate(np.isfinite(a).view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    idx = np.flatnonzero(some & where if where is not None else some)
     centre = (idx // w + 1) * (w + 2) + idx % w + 1          # the pixel in the padded image
     offsets = np.array([i * (w + 2) + j for i in (-1, 0, 1) for j in (-1, 0, 1)])
     st = np.sort(p[centre[:, None] + offsets[None, :]], axis=1)   # NaN last
@@ -301,7 +319,7 @@ def _plane_normal(zm: np.ndarray, xs: np.ndarray, ys: np.ndarray, wts: np.ndarra
         aw = a * w[:, None]
         v = np.linalg.lstsq(aw.T @ a, aw.T @ q, rcond=None)[0]
         r = q - a @ v
-        mad = float(np.median(np.abs(r[w > 0]))) * 1.4826 + 1e-6
+        mad = _median(np.abs(r[w > 0])) * 1.4826 + 1e-6
         u = r / (4.685 * mad)
         w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
         if np.count_nonzero(w) < MIN_GROUND_PX:
@@ -609,15 +627,18 @@ class ScaleFusion:
             return None
         zm, zp, sig = zm_all[idx], zp_all[idx], sig_all[idx]
         offset = self._est.offset_m if self._est is not None else 0.0
-        spread_px = (np.percentile(zp, 90) - np.percentile(zp, 10)) / max(np.median(zp), 1e-6)
-        fit_offset = allow_offset and spread_px >= OFFSET_MIN_SPREAD
+        # (The spread is only needed when an offset may be fitted: three partial sorts per fit.)
+        fit_offset = False
+        if allow_offset:
+            p10, p90 = np.percentile(zp, (10, 90))            # one call: the same values as two
+            fit_offset = (p90 - p10) / max(_median(zp), 1e-6) >= OFFSET_MIN_SPREAD
         # IRLS, Tukey biweight on residuals normalised by the Z^2 noise model and a robust sigma.
         s_n = 0.03
         wts = np.ones_like(zm)
         for _ in range(8):
             prev = (scale, offset)
             r = (zm - (scale * zp + offset)) / sig
-            mad = float(np.median(np.abs(r[wts > 0]))) if np.any(wts > 0) else 0.0
+            mad = _median(np.abs(r[wts > 0])) if np.any(wts > 0) else 0.0
             s_n = max(1.4826 * mad, 0.004)
             # Symmetric on purpose: a tighter cut below (obstacles are closer than the ground) biased
             # the scale by truncating the noise more than it removed obstacles.
