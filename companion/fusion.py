@@ -171,9 +171,7 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     flat = np.zeros(zm.shape, dtype=bool)
     if zm.shape[0] <= 2 * k:
         return flat
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lm = np.log(np.where(np.isfinite(zm) & (zm > 0), zm, np.nan))
-        lp = np.log(np.where(np.isfinite(zp) & (zp > 0), zp, np.nan))
+    lm, lp = _log_or_nan(zm), _log_or_nan(zp)
     g_m = lm[2 * k:] - lm[:-2 * k]
     g_p = lp[2 * k:] - lp[:-2 * k]
     # A 3-column median steadies the noisy low-light measurement.
@@ -201,6 +199,15 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     return flat
 
 
+def _log_or_nan(z: np.ndarray) -> np.ndarray:
+    """ln z where z is finite and positive, else NaN; the logarithm only where it is needed (in the
+    dark most of the image has no depth, and np.log of NaN is not free)."""
+    out = np.full(z.shape, np.nan, dtype=z.dtype)
+    ok = np.isfinite(z) & (z > 0)
+    out[ok] = np.log(z[ok])
+    return out
+
+
 def _median(x: np.ndarray) -> float:
     """np.median of a 1-D array, bit for bit (NaN if any is NaN), from one partial sort: np.median's
     overhead was a third of the IRLS loops' time."""
@@ -219,6 +226,11 @@ def _nanmedian3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     three, or the mean of the two or the one that are not NaN. np.nanmedian takes 20x as long."""
     na, nb, nc = np.isnan(a), np.isnan(b), np.isnan(c)
     nan_count = na.view(np.uint8) + nb.view(np.uint8) + nc.view(np.uint8)
+    some = nan_count < 3
+    if np.count_nonzero(some) < some.size // 2:       # mostly empty (the dark): only where there is a value
+        out = np.full(a.shape, np.nan, dtype=np.result_type(a, b, c))
+        out[some] = _nanmedian3(a[some], b[some], c[some])
+        return out
     with np.errstate(invalid="ignore"):                    # inf - inf: NaN, as np.nanmedian gives
         med = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
         total = np.where(na, 0.0, a) + np.where(nb, 0.0, b) + np.where(nc, 0.0, c)   # the NaNs as 0
@@ -528,13 +540,20 @@ class ScaleFusion:
         gx, gy = np.meshgrid(xn[0, ::stride].astype(np.float64), yn[::stride, 0].astype(np.float64))
         xs, ys = gx.ravel(), gy.ravel()
         level = (n_cam, d_m)
-        zp_level = predicted_ground_depth(n_cam, d_m, gx, gy)
+        zp_level = predicted_ground_depth(n_cam, d_m, gx[:1], gy[:, :1])   # broadcast: the same values
+        zp_best = zp_level.ravel().astype(np.float64)
+        # Taking walls out only lowers the share measured: when even the share before that is too low
+        # (the dark), the flatness test, most of this frame's cost there, cannot change the verdict.
+        upper = _near_ground_measured(zm2.ravel(), zp_best, self.min_depth_m, self.max_depth_m)
+        if upper < MIN_GROUND_MEASURED:
+            self._ground_problem = (f"ground barely measured: at most {100 * upper:.1f} % of it has depth "
+                                   f"(at least {100 * MIN_GROUND_MEASURED:.0f} %)")
+            return None, level
         flat = _too_flat_for_ground(zm2, zp_level, k=max(1, round(FLATNESS_SPAN_PX / stride)))
         zm = np.where(flat, np.nan, zm2).ravel()
         plane = level
         # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
         # (measured: offsets at their bound) before the normal has been corrected.
-        zp_best = zp_level.ravel().astype(np.float64)
         measured = _near_ground_measured(zm, zp_best, self.min_depth_m, self.max_depth_m)
         if measured < MIN_GROUND_MEASURED:
             self._ground_problem = (f"ground barely measured: {100 * measured:.1f} % of it has depth "

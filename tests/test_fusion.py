@@ -662,3 +662,25 @@ def test_ground_mask_is_the_tolerance_band_written_out(corrected):
         got = f._ground_mask(depth, z_pred, est)
         assert np.array_equal(got, want)
     assert 0.2 < want.mean() < 0.9
+
+
+def test_median_by_partial_sort_is_numpys_median():
+    from companion.fusion import _median
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 10, 11, 400, 401):
+        for x in (rng.normal(size=n), np.round(rng.normal(size=n), 1)):
+            assert _median(x) == float(np.median(x)), n
+    assert math.isnan(_median(np.array([1.0, np.nan, 2.0]))) and math.isnan(_median(np.array([])))
+
+
+def test_a_dark_frame_is_refused_before_the_flatness_test_with_the_same_verdict():
+    """Under MIN_GROUND_MEASURED even before walls are taken out: refused at once (the flatness test
+    was most of a dark frame's cost), saying 'at most' the share it measured."""
+    f = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    rcfg, mount, z, range_m = level_floor_at_2m()
+    dark = np.full_like(z, np.nan)
+    keep = np.random.default_rng(0).random(z.shape) < 0.003
+    dark[keep] = 1.1 * z[keep]
+    res = hover_update(f, dark, 0.0, 0, range_m, rcfg, mount)
+    assert res.raw_scale is None and res.state == "unfused"
+    assert res.reason.startswith("ground barely measured: at most") and "(at least 1 %)" in res.reason
