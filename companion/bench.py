@@ -32,7 +32,7 @@ import numpy as np
 from .errors import ConfigError, ModelError
 
 RESOLUTIONS = {"640x360": (640, 360), "vga": (640, 480), "hd720": (1280, 720)}
-PARTS = ("full", "model", "geometry", "uvc")
+PARTS = ("full", "model", "geometry", "uvc", "fusion")
 DEFAULT_MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury2014"
 
 
@@ -435,6 +435,36 @@ def bench_geometry(width: int, height: int, repeats: int = 200) -> dict:
     return {"pixels": width * height, "geometry": stats_ms(tg), "band_loop": stats_ms(tb)}
 
 
+# --- part 5: the fusion with the ground in view ----------------------------------------------------
+FUSION_LUX = (300.0, 3.0, 0.3)
+
+
+def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 16, passes: int = 3) -> dict:
+    """``ScaleFusion.update`` on the fusion measurements' yard flight (sitl.measure.fusion_inputs: the
+    simulated ZED, depth 10 % long, the laser pointing down), where the ground is in view and fitted on
+    every frame: what the fusion costs in flight. The full-path part's frames (a wall close ahead) are
+    rarely fitted. Rendering is not timed; each pass starts a fresh filter."""
+    from sitl.measure import fusion_inputs
+    from .config import CameraConfig, FusionConfig, RangefinderConfig
+    from .fusion import ScaleFusion
+    out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
+           "passes": passes, "lux": {}}
+    for lux in lux_levels:
+        inputs = list(fusion_inputs(1.10, 0.0, lux, frames, 15.0, f"{width}x{height}", seed=0))
+        times, fitted = [], 0
+        for _ in range(passes):
+            fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+            for frame, sample, attitude, now_s, _truth in inputs:
+                t0 = time.perf_counter()
+                res = fusion.update(frame, sample, attitude, now_s)
+                times.append((time.perf_counter() - t0) * 1e3)
+                fitted += res.raw_scale is not None
+        out["lux"][f"{lux:g}"] = {**stats_ms(times), "fitted_share": fitted / (frames * passes),
+                                  "measured_share": float(np.mean([np.isfinite(f.depth_m).mean()
+                                                                   for f, *_ in inputs]))}
+    return out
+
+
 # --- part 4: the uvc source's stereo matcher -----------------------------------------------------
 def _fit_640x360(img: np.ndarray, scale: float, interpolation) -> np.ndarray:
     import cv2
@@ -543,7 +573,7 @@ def _f(v, fmt="{:.2f}"):
 
 def flat_summary(res: dict) -> dict:
     """The headline keys (docs/performance.md) next to the detailed sections."""
-    full, model, geo, uvc = (res.get(k) or {} for k in PARTS)
+    full, model, geo, uvc, fus = (res.get(k) or {} for k in PARTS)
     default_uvc = (uvc.get("variants") or {}).get("default", {})
     return {
         "cpu": res["env"]["cpu"], "resolution": res["resolution"],
@@ -554,6 +584,7 @@ def flat_summary(res: dict) -> dict:
         "band_loop_p50_ms": (geo.get("band_loop") or {}).get("p50_ms"),
         "uvc_match_fps": default_uvc.get("fps"),
         "rss_growth_mb": full.get("rss_growth_mb"),
+        "fusion_ground_p50_ms": {lux: v["p50_ms"] for lux, v in (fus.get("lux") or {}).items()} or None,
         "stages": {k: {"p50_ms": v["p50_ms"], "p99_ms": v["p99_ms"]} for k, v in (full.get("stages") or {}).items()},
     }
 
@@ -620,6 +651,13 @@ def table(res: dict) -> str:
             lines.append(f"  (ground truth within the search range: "
                          f"{100 * u['variants']['default']['gt_within_search_range']:.0f} % of pixels)")
             lines.append("")
+    fus = res.get("fusion")
+    if fus:
+        lines.append(f"fusion with the ground in view ({fus['scene']}, {fus['frames']} frames x {fus['passes']}):")
+        for lux, v in fus["lux"].items():
+            lines.append(f"  {lux:>5s} lux: {_f(v['p50_ms'])} ms median (p99 {_f(v['p99_ms'])}), ground fitted on "
+                         f"{100 * v['fitted_share']:.0f} % of frames, {100 * v['measured_share']:.0f} % of pixels with depth")
+        lines.append("")
     lines.append("headline: " + ", ".join(f"{k} {_f(v) if isinstance(v, float) else v}" for k, v in s.items()
                                          if k not in ("stages", "cpu")))
     return "\n".join(lines)
@@ -647,6 +685,8 @@ def run_bench(resolution: str = "640x360", duration_s: float = 20.0, warmup_s: f
         res["geometry"] = bench_geometry(width, height, repeats=max(20, repeats * 5))
     if "uvc" in parts:
         res["uvc"] = bench_uvc(Path(middlebury), repeats=max(10, repeats))
+    if "fusion" in parts:
+        res["fusion"] = bench_fusion(width, height)
     res["env"]["load_1min_end"] = round(os.getloadavg()[0], 2)
     res["summary"] = flat_summary(res)
     return res

@@ -213,6 +213,30 @@ def _yard_camera(scene, resolution: str, camera: str):
                         depth_fn=sim_depth_fn(CameraConfig(sim_matcher=camera)))
 
 
+def fusion_inputs(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
+                  resolution: str = "640x360", seed: int = 0, faults=None, camera: str = "zed"):
+    """What ``fusion_frames`` feeds the fusion, per frame: (DepthFrame with the mis-scaled camera depth,
+    RangeSample, Attitude, now_s, the true depth). Also what ``companion bench --parts fusion`` times."""
+    from companion.frame import Attitude, Mount
+    from .lidar import LidarFaults, LidarLite, to_range_sample
+    from .scene import get_scene
+    if camera not in CAMERA_PATHS:
+        raise ValueError(f"camera {camera!r}: one of {', '.join(CAMERA_PATHS)}")
+    scene = get_scene("yard")
+    cam = _yard_camera(scene, resolution, camera)
+    laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults or LidarFaults(), seed=seed + 1)
+    rng = np.random.default_rng(seed)
+    for i in range(frames):
+        t = i / fps
+        state = yard_flight_state(t)
+        frame = cam.capture(state, t, lux, rng, seq=i)
+        depth = frame.depth_m.copy()
+        fin = np.isfinite(depth)
+        depth[fin] = scale * depth[fin] + offset_m
+        yield (frame.with_depth(depth), to_range_sample(laser.measure(state, t)),
+               Attitude(t, state.roll_rad, state.pitch_rad), t + 0.01, frame.truth_m)
+
+
 def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,
                   resolution: str = "640x360", seed: int = 0, faults=None, camera: str = "zed"):
     """Fly over the yard toward its wall (1.5 m/s, climbing 0.2 m/s, wobbling) with the simulated
@@ -225,27 +249,11 @@ def fusion_frames(scale: float, offset_m: float, lux: float, frames: int = 60, f
     scale error stands for a wrong baseline or focal length in the calibration, so it is applied to
     the depth after matching in both cases."""
     from companion.config import CameraConfig, FusionConfig, RangefinderConfig
-    from companion.frame import Attitude, Mount
     from companion.fusion import ScaleFusion
-    from .lidar import LidarFaults, LidarLite, to_range_sample
-    from .scene import get_scene
-    if camera not in CAMERA_PATHS:
-        raise ValueError(f"camera {camera!r}: one of {', '.join(CAMERA_PATHS)}")
-    scene = get_scene("yard")
-    cam = _yard_camera(scene, resolution, camera)
-    laser = LidarLite(scene, mount=Mount(z_m=0.05), faults=faults or LidarFaults(), seed=seed + 1)
-    rng = np.random.default_rng(seed)
     fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
-    for i in range(frames):
-        t = i / fps
-        state = yard_flight_state(t)
-        frame = cam.capture(state, t, lux, rng, seq=i)
-        depth = frame.depth_m.copy()
-        fin = np.isfinite(depth)
-        depth[fin] = scale * depth[fin] + offset_m
-        res = fusion.update(frame.with_depth(depth), to_range_sample(laser.measure(state, t)),
-                            Attitude(t, state.roll_rad, state.pitch_rad), t + 0.01)
-        yield res, depth, frame.truth_m
+    for frame, sample, attitude, now_s, truth in fusion_inputs(scale, offset_m, lux, frames, fps, resolution,
+                                                                seed, faults, camera):
+        yield fusion.update(frame, sample, attitude, now_s), frame.depth_m, truth
 
 
 def fusion_flight(scale: float, offset_m: float, lux: float, frames: int = 60, fps: float = 15.0,

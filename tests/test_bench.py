@@ -128,3 +128,14 @@ def test_bad_arguments_are_clear():
     with pytest.raises(ConfigError, match="parts"):
         bench.run_bench(parts=("full", "disk"))
     assert cli.main(["bench", "--duration", "0"]) == 2
+
+
+def test_the_fusion_part_times_frames_whose_ground_is_fitted():
+    """The full path's frames (a wall close ahead) rarely get a ground fit; this part times the yard
+    flight, where the fit runs on every frame in good and low light and is refused in the dark."""
+    res = bench.bench_fusion(160, 90, lux_levels=(300.0, 0.3), frames=3, passes=1)
+    good, dark = res["lux"]["300"], res["lux"]["0.3"]
+    assert good["fitted_share"] == 1.0 and good["n"] == 3 and good["p50_ms"] > 0
+    assert dark["fitted_share"] == 0.0 and dark["measured_share"] < good["measured_share"]
+    summary = bench.flat_summary({"env": {"cpu": "x"}, "resolution": "160x90", "fusion": res})
+    assert set(summary["fusion_ground_p50_ms"]) == {"300", "0.3"}
