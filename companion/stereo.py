@@ -94,12 +94,11 @@ class StereoMatcher:
                               f"{left_u8.dtype} {left_u8.shape} and {right_u8.dtype} {right_u8.shape}")
         raw = self._m.compute(left_u8, right_u8)          # int16, disparity x 16; < 0 = no match
         disp = np.multiply(raw, np.float32(1.0 / 16.0), dtype=np.float32)
-        np.copyto(disp, np.float32(np.nan), where=raw < 0)
+        _put(disp, np.nan, raw < 0)
         # The texture test and the refinement's normalisation share the left image's local statistics.
         stats = local_mean_var(left_u8, self.p.texture_window) if self.p.texture_excess > 0 else None
         if stats is not None:              # in the dark SGBM "matches" sensor noise on flat surfaces
-            np.copyto(disp, np.float32(np.nan),
-                      where=~textured(left_u8, self.p.texture_window, self.p.texture_excess, stats))
+            _put(disp, np.nan, ~textured(left_u8, self.p.texture_window, self.p.texture_excess, stats))
         if self.p.subpixel == "lk":
             disp = refine_subpixel(disp, left_u8, right_u8, grid=self._grid(disp.shape),
                                    left_mean_var=stats if self.p.texture_window == REFINE_NORM_PX else None)
@@ -115,11 +114,20 @@ class StereoMatcher:
         disp = self.disparity(left_u8, right_u8)
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.float32(fx_px * baseline_m) / disp
-        depth[disp == 0] = np.inf
-        depth[depth > self.p.max_depth_m] = np.inf
-        depth[depth < self.p.min_depth_m] = -np.inf
-        depth[np.isnan(disp)] = np.nan
+        _put(depth, np.inf, disp == 0)
+        _put(depth, np.inf, depth > self.p.max_depth_m)
+        _put(depth, -np.inf, depth < self.p.min_depth_m)
+        _put(depth, np.nan, np.isnan(disp))
         return depth
+
+
+def _put(dst: np.ndarray, src, mask: np.ndarray) -> np.ndarray:
+    """dst[mask] = src (an array of dst's shape, or a scalar), in place, through OpenCV's masked copy:
+    numpy's masked assignment branches per pixel and took 1-1.5 ms per 640x360 image here."""
+    if np.ndim(src) == 0:
+        src = np.full(dst.shape, src, dtype=dst.dtype)
+    cv2.copyTo(src, mask.view(np.uint8), dst)
+    return dst
 
 
 _NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -206,19 +214,19 @@ def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarr
     map_x = cv2.subtract(xs, d)
     warped = cv2.remap(right, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
     g = cv2.remap(grad, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
-    np.copyto(g, np.float32(0.0), where=~ok)   # only matched pixels enter the sums
+    _put(g, 0.0, ~ok)                         # only matched pixels enter the sums
     size = (window_px, window_px)
     num = cv2.boxFilter(cv2.multiply(g, cv2.subtract(left, warped)), -1, size, normalize=False)
     den = cv2.boxFilter(cv2.multiply(g, g), -1, size, normalize=False)
     step = cv2.divide(num, cv2.max(den, 1e-6), scale=-1.0)
-    np.copyto(step, np.float32(0.0), where=den <= 1e-6)   # no gradient in the window: nothing to fit
+    _put(step, 0.0, den <= 1e-6)              # no gradient in the window: nothing to fit
     np.clip(step, -max_step_px, max_step_px, out=step)
     out = disp_px + step                      # NaN stays NaN
     # A match stays a match on the same side of zero: zero disparity (at infinity) is left alone and a
     # positive one never becomes <= 0 (which would read as "too close" or "infinitely far").
     pos = disp_px > 0
     np.maximum(out, np.float32(1.0 / 16.0), out=out)   # NaN stays NaN; the others are restored next
-    np.copyto(out, disp_px, where=~pos & ok)
+    _put(out, disp_px, ~pos & ok)
     return out
 
 
