@@ -207,7 +207,9 @@ class _Scratch:
     def __init__(self, blk: tuple[int, int]):
         f32 = lambda: np.empty(blk, np.float32)            # noqa: E731
         self.fa, self.fb, self.fc, self.fd = f32(), f32(), f32(), f32()
+        self.fe, self.ff = f32(), f32()
         self.take, self.u8 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
+        self.m1, self.m2 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
         self.r_floor = np.full(blk, np.finfo(np.float32).tiny, np.float32)   # range > 0
 
 
@@ -272,6 +274,51 @@ def _inverse(x: float) -> float:
     return math.inf if x == 0.0 else 1.0 / x
 
 
+_F = np.float32
+_ATAN_P = (_F(8.05374449538e-2), _F(1.38776856032e-1), _F(1.99777106478e-1), _F(3.33329491539e-1))
+_NEAR_BOUNDARY = 1e-3      # element coordinates this close to a whole number get the exact arctan2
+
+
+def _approx_arctan2(y: np.ndarray, x: np.ndarray, out: np.ndarray, t: np.ndarray, u: np.ndarray,
+                    m1: np.ndarray, m2: np.ndarray) -> np.ndarray:
+    """arctan2(y, x) in float32 to ~3e-7 rad (Cephes' atanf polynomial after reduction to [0, 1] and
+    around pi/4), from whole-array passes; selections by OpenCV's masked copy, as numpy's masked
+    operations branch per pixel. t, u: float32 scratch; m1, m2: uint8 scratch; all of y's shape."""
+    np.abs(x, out=t)
+    np.abs(y, out=u)
+    cv2.compare(u, t, cv2.CMP_GT, dst=m1)                # |y| > |x|: the angle is pi/2 - atan(|x| / |y|)
+    np.maximum(t, u, out=out)
+    np.minimum(t, u, out=t)
+    np.maximum(out, _F(1e-30), out=out)
+    np.divide(t, out, out=t)                             # q = min / max, in [0, 1]
+    cv2.compare(t, 0.41421356, cv2.CMP_GT, dst=m2)       # q > tan(pi/8): atan q = pi/4 + atan((q-1)/(q+1))
+    np.subtract(t, _F(1.0), out=u)
+    np.add(t, _F(1.0), out=out)
+    np.divide(u, out, out=u)
+    cv2.copyTo(u, m2, t)
+    np.multiply(t, t, out=u)
+    np.multiply(u, _ATAN_P[0], out=out)
+    out -= _ATAN_P[1]
+    out *= u
+    out += _ATAN_P[2]
+    out *= u
+    out -= _ATAN_P[3]
+    out *= u
+    out *= t
+    out += t
+    np.add(out, _F(math.pi / 4), out=u)
+    cv2.copyTo(u, m2, out)
+    np.subtract(_F(math.pi / 2), out, out=u)
+    cv2.copyTo(u, m1, out)
+    cv2.compare(x, 0.0, cv2.CMP_LT, dst=m1)
+    np.subtract(_F(math.pi), out, out=u)
+    cv2.copyTo(u, m1, out)
+    cv2.compare(y, 0.0, cv2.CMP_LT, dst=m1)
+    np.negative(out, out=u)
+    cv2.copyTo(u, m1, out)
+    return out
+
+
 class _TableBuilder:
     """Per-pixel tables for one (camera, mount, attitude, layout, band), built block by block."""
 
@@ -300,14 +347,34 @@ class _TableBuilder:
         self.px4 = layout.kind == "px4"
         self.nbins, self.lo_cm = nbins, cfg.min_distance_cm
 
+    def _coordinate(self, bearing_rad: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """f = bearing / increment + 36 in float32, one rounding per step (no FMA: reproducible)."""
+        np.multiply(bearing_rad, _F(self.scale), out=out)
+        out += _F(COUNT / 2.0)
+        return out
+
     def block(self, w: _Scratch, r0: int, r1: int, t: _Tables) -> None:
         n = r1 - r0
         k100, r_band, base = t.k100[r0:r1], t.r_band[r0:r1], t.base[r0:r1]
         x100 = _outer(self.x[0][r0:r1], self.x[1], w.fa[:n])
         y100 = _outer(self.y[0][r0:r1], self.y[1], w.fb[:n])
-        cv2.magnitude(x100, y100, k100)
-        f = np.arctan2(y100, x100, out=w.fc[:n])
-        cv2.addWeighted(f, self.scale, f, 0.0, COUNT / 2.0, dst=f)
+        # numpy, not cv2.magnitude / cv2.addWeighted: those round differently in their SIMD body and
+        # scalar tail, and where the tail falls depends on OpenCV's thread split, so the tables
+        # differed by an ulp from run to run (and a floor() at a whole number with them).
+        np.multiply(x100, x100, out=k100)
+        k100 += np.multiply(y100, y100, out=w.fe[:n])
+        np.sqrt(k100, out=k100)
+        # Only whole parts of the element coordinate f = bearing / increment + 36 are used. np.arctan2
+        # is most of the table's cost without AVX-512 (scalar libm), so the bearing comes from a
+        # polynomial first, and pixels whose f lies within _NEAR_BOUNDARY of a whole number (the
+        # polynomial is off by < 2e-5 there) get np.arctan2's value: the tables are the same bit for bit.
+        a = _approx_arctan2(y100, x100, w.fc[:n], w.fe[:n], w.ff[:n], w.m1[:n], w.m2[:n])
+        f = self._coordinate(a, w.fd[:n])
+        np.subtract(f, np.rint(f, out=w.fe[:n]), out=w.fe[:n])
+        near = np.flatnonzero(np.abs(w.fe[:n], out=w.fe[:n]) < _NEAR_BOUNDARY)
+        if near.size:
+            a.ravel()[near] = np.arctan2(y100.ravel()[near], x100.ravel()[near])
+        f = self._coordinate(a, a)
         if self.px4:  # full circle: a bearing exactly 180 degrees from mid is element 0
             over = cv2.compare(f, float(COUNT), cv2.CMP_GE, dst=w.u8[:n])
             cv2.subtract(f, float(COUNT), dst=f, mask=over)

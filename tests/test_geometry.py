@@ -527,3 +527,48 @@ def test_two_threads_on_halves_of_a_vga_frame_match_one_thread_and_the_reference
         assert np.array_equal(two == UNKNOWN, ref == UNKNOWN) and np.array_equal(two == FREE, ref == FREE), kind
         assert np.abs(two.astype(np.int64) - ref).max() <= 1, kind
         assert (two == UNKNOWN).sum() >= 2, kind                 # the NaN columns' elements
+
+
+def test_the_bearing_polynomial_is_as_close_as_float32_arctan2():
+    rng = np.random.default_rng(3)
+    y = np.concatenate([rng.normal(size=4000), [0.0, 0.0, -0.0, 1.0, -1.0, 0.0, 3.0]]).astype(np.float32)
+    x = np.concatenate([rng.normal(size=4000), [0.0, -1.0, -1.0, 0.0, 0.0, 1.0, 3.0]]).astype(np.float32)
+    y, x = (v * np.float32(100.0) for v in (y[None, :], x[None, :]))
+    scratch = [np.empty_like(x) for _ in range(3)] + [np.empty(x.shape, np.uint8) for _ in range(2)]
+    got = geometry._approx_arctan2(y, x, *scratch)
+    exact = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    # The same direction: -0.0 behind reads +pi here, -pi in numpy (the table takes numpy's value there:
+    # f is then a whole number, which always gets np.arctan2).
+    turn = (got - exact + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(turn).max() < 4e-7
+
+
+@pytest.mark.parametrize("kind", ["fov", "px4"])
+def test_tables_give_np_arctan2s_elements_and_are_the_same_every_build(kind):
+    """The element index per pixel is floor(arctan2 / increment + 36) with numpy's arctan2 itself (the
+    polynomial only decides which pixels are far from a boundary), and building the tables twice gives
+    the same bits (cv2.magnitude's threads once made them differ by an ulp from run to run)."""
+    intr = Intrinsics(300.0, 300.0, 320.0, 180.0, 640, 360)
+    mount, cfg = Mount(pitch_deg=-20.0, roll_deg=5.0), ObstacleConfig()
+    layout = geometry.make_layout(kind, [(intr, mount)])
+    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
+
+    def build():
+        b = geometry._TableBuilder(intr, mount, 0.1, -0.2, layout, cfg, nbins)
+        t = geometry._Tables(*(np.empty((360, 640), np.float32) for _ in range(3)), nbins)
+        sc = geometry._Scratch((90, 640))
+        for r0 in range(0, 360, 90):
+            b.block(sc, r0, r0 + 90, t)
+        return b, t
+
+    b, first = build()
+    for _ in range(3):
+        again = build()[1]
+        assert all(np.array_equal(getattr(again, k), getattr(first, k)) for k in ("base", "k100", "r_band"))
+    x100 = np.add(b.x[0][:, None], b.x[1][None, :])
+    y100 = np.add(b.y[0][:, None], b.y[1][None, :])
+    f = np.multiply(np.arctan2(y100, x100), np.float32(b.scale)) + np.float32(36.0)
+    if kind == "px4":
+        f = np.where(f >= 72, f - np.float32(72.0), f)
+    element = np.floor(np.clip(f, -0.5, 72.5))
+    assert np.array_equal((first.base - (nbins - cfg.min_distance_cm)) / nbins, element)
