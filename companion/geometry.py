@@ -250,6 +250,16 @@ def _pool() -> ThreadPoolExecutor:
     return _POOL
 
 
+def _forget_pool_in_child() -> None:
+    """A forked child inherits the executor but not its thread: work submitted there would never run."""
+    global _POOL
+    _POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_in_child)
+
+
 _LOCK = threading.Lock()
 _CACHE: "OrderedDict[tuple, _Tables]" = OrderedDict()
 _CACHE_SIZE = 4

@@ -13,6 +13,10 @@ point in the centre: hfov = 2 atan(320/264) = 100.97 degrees.
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -572,3 +576,27 @@ def test_tables_give_np_arctan2s_elements_and_are_the_same_every_build(kind):
         f = np.where(f >= 72, f - np.float32(72.0), f)
     element = np.floor(np.clip(f, -0.5, 72.5))
     assert np.array_equal((first.base - (nbins - cfg.min_distance_cm)) / nbins, element)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="fork: POSIX only")
+def test_a_forked_child_still_gets_its_distances():
+    """The second thread is an executor's: a child forked after its first use inherits the executor but
+    not the thread, and without the at-fork reset its first frame waited forever."""
+    script = textwrap.dedent("""
+        import os, signal, numpy as np
+        from companion import geometry as g
+        from companion.config import ObstacleConfig
+        from companion.frame import Intrinsics, Mount
+        intr, cfg = Intrinsics(300., 300., 320., 180., 640, 360), ObstacleConfig()
+        layout = g.make_layout("fov", [(intr, Mount())])
+        z = np.full((360, 640), 5.0, np.float32)
+        g.obstacle_distances_cm(z, intr, Mount(), 0.0, 0.0, layout, cfg)
+        pid = os.fork()
+        if pid == 0:
+            signal.alarm(20)
+            d = g.obstacle_distances_cm(z, intr, Mount(), 0.01, 0.0, layout, cfg)
+            os._exit(0 if 499 <= int(d.min()) <= 500 else 3)       # the wall, 5 m ahead
+        print(os.waitpid(pid, 0)[1])
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
+    assert done.stdout.strip() == "0", done.stdout + done.stderr
