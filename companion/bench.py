@@ -435,36 +435,6 @@ def bench_geometry(width: int, height: int, repeats: int = 200) -> dict:
     return {"pixels": width * height, "geometry": stats_ms(tg), "band_loop": stats_ms(tb)}
 
 
-# --- part 5: the fusion with the ground in view ----------------------------------------------------
-FUSION_LUX = (300.0, 3.0, 0.3)
-
-
-def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 16, passes: int = 3) -> dict:
-    """``ScaleFusion.update`` on the fusion measurements' yard flight (sitl.measure.fusion_inputs: the
-    simulated ZED, depth 10 % long, the laser pointing down), where the ground is in view and fitted on
-    every frame: what the fusion costs in flight. The full-path part's frames (a wall close ahead) are
-    rarely fitted. Rendering is not timed; each pass starts a fresh filter."""
-    from sitl.measure import fusion_inputs
-    from .config import CameraConfig, FusionConfig, RangefinderConfig
-    from .fusion import ScaleFusion
-    out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
-           "passes": passes, "lux": {}}
-    for lux in lux_levels:
-        inputs = list(fusion_inputs(1.10, 0.0, lux, frames, 15.0, f"{width}x{height}", seed=0))
-        times, fitted = [], 0
-        for _ in range(passes):
-            fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
-            for frame, sample, attitude, now_s, _truth in inputs:
-                t0 = time.perf_counter()
-                res = fusion.update(frame, sample, attitude, now_s)
-                times.append((time.perf_counter() - t0) * 1e3)
-                fitted += res.raw_scale is not None
-        out["lux"][f"{lux:g}"] = {**stats_ms(times), "fitted_share": fitted / (frames * passes),
-                                  "measured_share": float(np.mean([np.isfinite(f.depth_m).mean()
-                                                                   for f, *_ in inputs]))}
-    return out
-
-
 # --- part 4: the uvc source's stereo matcher -----------------------------------------------------
 def _fit_640x360(img: np.ndarray, scale: float, interpolation) -> np.ndarray:
     import cv2
@@ -563,6 +533,36 @@ def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("subpix
                                   "inlier_median_px": float(np.median(np.abs(np.concatenate(signed)))),
                                   "subpixel_bias_px": bias,
                                   "gt_within_search_range": float(np.mean(in_range))}
+    return out
+
+
+# --- part 5: the fusion with the ground in view ----------------------------------------------------
+FUSION_LUX = (300.0, 3.0, 0.3)
+
+
+def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 16, passes: int = 3) -> dict:
+    """``ScaleFusion.update`` on the fusion measurements' yard flight (sitl.measure.fusion_inputs: the
+    simulated ZED, depth 10 % long, the laser pointing down), where the ground is in view and fitted on
+    every frame: what the fusion costs in flight. The full-path part's frames (a wall close ahead) are
+    rarely fitted. Rendering is not timed; each pass starts a fresh filter."""
+    from sitl.measure import fusion_inputs
+    from .config import CameraConfig, FusionConfig, RangefinderConfig
+    from .fusion import ScaleFusion
+    out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
+           "passes": passes, "lux": {}}
+    for lux in lux_levels:
+        inputs = list(fusion_inputs(1.10, 0.0, lux, frames, 15.0, f"{width}x{height}", seed=0))
+        times, fitted = [], 0
+        for _ in range(passes):
+            fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+            for frame, sample, attitude, now_s, _truth in inputs:
+                t0 = time.perf_counter()
+                res = fusion.update(frame, sample, attitude, now_s)
+                times.append((time.perf_counter() - t0) * 1e3)
+                fitted += res.raw_scale is not None
+        out["lux"][f"{lux:g}"] = {**stats_ms(times), "fitted_share": fitted / (frames * passes),
+                                  "measured_share": float(np.mean([np.isfinite(f.depth_m).mean()
+                                                                   for f, *_ in inputs]))}
     return out
 
 

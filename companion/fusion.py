@@ -213,7 +213,7 @@ def _median(x: np.ndarray) -> float:
     overhead was a third of the IRLS loops' time."""
     n = x.size
     if n == 0 or np.isnan(x).any():
-        return float(np.median(x)) if n else float("nan")
+        return float("nan")
     k = n // 2
     if n % 2:
         return float(np.partition(x, k)[k])

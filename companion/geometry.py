@@ -236,8 +236,9 @@ class _Workspace:
         return _Tables(*(np.empty(self.shape, np.float32) for _ in range(3)), nbins)
 
 
-# Two threads, each on half the rows: OpenCV and np.bincount release the GIL, so the second core
-# halves the time (a 640x360 frame: 2.4 -> ~1.3 ms on the 2-core AMD host). Small images stay on one.
+# Two threads, each on half the rows: OpenCV and np.bincount release the GIL (a 640x360 frame: 2.4 ->
+# 2.0 ms on the 2-core AMD host, whose cores slow each other down; more on dedicated cores). Small
+# images stay on one.
 _PARTS = 2 if (os.cpu_count() or 1) >= 2 else 1
 _PARALLEL_MIN_PX = 65536
 _POOL: ThreadPoolExecutor | None = None
@@ -426,8 +427,7 @@ def _rows_histogram(w: _Workspace, sc: _Scratch, t: _Tables, builder: "_TableBui
         if builder is not None:
             builder.block(sc, r0, r1, t)
         zb = z[r0:r1]
-        # cv2 does the elementwise work (2-4x faster than numpy here). NaN fails
-        # every comparison, so invalid pixels drop out without a separate mask.
+        # cv2 does the elementwise work (2-4x faster than numpy here).
         r_cm = cv2.multiply(zb, t.k100[r0:r1], dst=sc.fd[:n])          # horizontal range, cm
         # Ranges beyond max (and +inf) become max + 1 first: such a point is taken
         # (as free evidence) exactly when its ray is still in the band at max + 1, so
