@@ -20,10 +20,11 @@ from companion.config import EnhancerConfig
 from companion.errors import ConfigError, ModelError
 from companion.frame import DepthFrame
 
-from .classical import FillGuided, NoEnhancer, Photometric, Temporal, finish
+from .classical import Consensus, FillGuided, NoEnhancer, Photometric, Temporal, finish
 from .weights import load_weights, read_manifest, shipped_dir
 
-CLASSICAL = {"none": NoEnhancer, "fill-guided": FillGuided, "temporal": Temporal, "photometric": Photometric}
+CLASSICAL = {"none": NoEnhancer, "fill-guided": FillGuided, "temporal": Temporal, "photometric": Photometric,
+             "consensus": Consensus}
 LEARNED = ("paper-depth", "paper-stereo", "ours")
 
 

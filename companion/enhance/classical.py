@@ -12,6 +12,9 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
                   that median is replaced by it; reset on a size change, a time jump or ``reset()``.
 - ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
                   both images (so left/right correspondence is kept), then SGBM again.
+- ``consensus``   each measurement averaged with the neighbours that agree with it (outliers left as
+                  measured), and a hole filled only where its 5x5 neighbourhood is measured and flat,
+                  with the nearest value there.
 """
 
 from __future__ import annotations
@@ -256,3 +259,118 @@ class Photometric:
         ok = finite_mask(depth)
         depth[~ok] = np.nan
         return finish(frame, depth, ok.astype(np.float32), self.cfg)
+
+
+class Consensus:
+    """``consensus``: smooth what agrees, fill only what is surrounded, never move anything farther.
+
+    1. A measurement within ``rel`` (inverse depth) of the median of the measurements around it
+       (~6x6 px) takes the mean of the agreeing measurements in its 15x15 px, or keeps its own
+       value where that mean is farther: noise on a surface averages out, and nothing is ever
+       reported farther than it was measured. A measurement that disagrees (a thin pole before a
+       wall, an edge, a mismatch) is left exactly as measured.
+    2. A hole (NaN) is filled only where at least ``fill_min`` of its 5x5 neighbours are measured
+       and the farthest of them is within ``fill_spread`` of the nearest — a small gap inside one
+       surface — and with the NEAREST of them.
+    The median is cv2.medianBlur (3x3 at half resolution) on an 8-bit log code of inverse depth
+    over the frame's measured range, with holes alternately coded 0 and 255 in a checkerboard: in
+    any window the holes then split (nearly) evenly below and above, so the window's median is the
+    median of its measurements. It only picks the agreeing set; the values come from the
+    measurements themselves. Parameters were chosen on the training scenes (docs/models.md).
+    """
+
+    name = "consensus"
+    SMOOTH_PX = 15
+    MEDIAN_HALF_PX = 3            # at half resolution: a ~6x6 px neighbourhood
+    FILL_PX = 5
+
+    def __init__(self, cfg: EnhancerConfig | None = None, rel: float = 0.10, fill_min: int = 12,
+                 fill_spread: float = 0.03) -> None:
+        self.cfg = cfg or EnhancerConfig()
+        self.rel = rel
+        self.fill_min = fill_min
+        self.fill_spread = fill_spread
+        self._board: np.ndarray | None = None
+        self._one: np.ndarray | None = None
+
+    def reset(self) -> None:
+        pass
+
+    def _checkerboard(self, shape) -> np.ndarray:
+        if self._board is None or self._board.shape != shape:
+            yy, xx = np.indices(shape)
+            self._board = ((yy + xx) % 2 == 1).astype(np.uint8) * 255
+        return self._board
+
+    def _ones(self, shape) -> np.ndarray:
+        if self._one is None or self._one.shape != shape:
+            self._one = np.ones(shape, np.float32)
+        return self._one
+
+    def enhance(self, frame: DepthFrame) -> DepthFrame:
+        d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
+        shape = d.shape
+        # cv2 masks (0/255) and masked copies throughout: numpy's masked assignment branches per
+        # pixel (~5 ns each), a third of this enhancer's time when it was written that way.
+        mu8 = cv2.inRange(d, 1e-30, float(np.finfo(np.float32).max))        # 255 = measured
+        if not cv2.countNonZero(mu8):
+            return finish(frame, np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32), self.cfg)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.float32(1.0) / d
+        q = np.zeros(shape, np.float32)
+        cv2.copyTo(r, mu8, q)                                   # inverse depth, holes 0
+        # Agreeing set: within rel of the measurement-only median of the ~6x6 px around, taken at
+        # half resolution (3x3 on every other row and column).
+        hq, hm = q[::2, ::2], mu8[::2, ::2]
+        logq = cv2.log(hq + (hm == 0).astype(np.float32))
+        lo, hi = cv2.minMaxLoc(logq, mask=hm)[:2]
+        step = max(hi - lo, 1e-6) / 253.0
+        code = self._checkerboard(hq.shape).copy()
+        cv2.copyTo(cv2.convertScaleAbs(logq, alpha=1.0 / step, beta=1.0 - lo / step), hm, code)
+        hmed = cv2.medianBlur(code, self.MEDIAN_HALF_PX)
+        hmed_q = cv2.exp(hmed.astype(np.float32) * np.float32(step) + np.float32(lo - step))
+        hmed_q[(hmed == 0) | (hmed == 255)] = np.nan            # no measurements there: agrees with nothing
+        med_q = cv2.resize(hmed_q, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+        agree = cv2.compare(cv2.absdiff(q, med_q), med_q * np.float32(self.rel), cv2.CMP_LE)
+        cv2.bitwise_and(agree, mu8, dst=agree)
+        # Smoothing: the mean of the agreeing neighbours in 15x15 px, never farther than measured.
+        # Even 2 % farther lifts a pixel near the top of the height band out of it and can turn a
+        # sector free (found on the yard, docs/models.md); a nearer value only moves a pixel
+        # toward the camera's height, never out of the band.
+        k = (self.SMOOTH_PX, self.SMOOTH_PX)
+        qa = np.zeros(shape, np.float32)
+        cv2.copyTo(q, agree, qa)
+        num = cv2.boxFilter(qa, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(agree, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        out_q = q.copy()
+        cv2.copyTo(cv2.max(cv2.divide(num, den, scale=255.0), q), agree, out_q)
+        q_raw = q
+        # Fills: a hole (NaN, not +-inf) with >= fill_min of its 5x5 neighbours measured and the
+        # farthest of them within fill_spread of the nearest takes the nearest (largest q). In
+        # r = 1/d a +-inf or negative neighbour is 0 or below, so it blocks the fill (a hole
+        # beside "too far" or "too close" stays unknown); NaN and 0 m become +inf, ignored.
+        f = (self.FILL_PX, self.FILL_PX)
+        kernel = np.ones(f, np.uint8)
+        cnt = cv2.boxFilter(mu8, cv2.CV_32F, f, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        q_near = cv2.dilate(q_raw, kernel)
+        cv2.patchNaNs(r, math.inf)
+        q_far = cv2.erode(r, kernel)
+        fill = cv2.compare(cnt, 255.0 * self.fill_min, cv2.CMP_GE)
+        cv2.bitwise_and(fill, cv2.compare(q_far, q_near * np.float32(1.0 - self.fill_spread), cv2.CMP_GE), dst=fill)
+        cv2.bitwise_and(fill, cv2.compare(d, d, cv2.CMP_NE), dst=fill)        # only NaN holes
+        cv2.copyTo(q_near, fill, out_q)
+        # Confidence: 1 measured, 0.5 (fill_min neighbours) .. 1 (all 25) for a fill.
+        n_win = float(f[0] * f[1])
+        fill_conf = cnt * np.float32(0.5 / (255.0 * (n_win - self.fill_min))) + np.float32(
+            0.5 - 0.5 * self.fill_min / (n_win - self.fill_min))
+        cv2.bitwise_and(fill, cv2.compare(fill_conf, float(self.cfg.confidence_min), cv2.CMP_GE), dst=fill)
+        conf = np.zeros(shape, np.float32)
+        cv2.copyTo(fill_conf, fill, conf)
+        inf = cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ)
+        cv2.copyTo(self._ones(shape), cv2.bitwise_or(mu8, inf), conf)
+        with np.errstate(divide="ignore"):
+            r = np.float32(1.0) / out_q
+        depth = np.full(shape, np.nan, np.float32)
+        cv2.copyTo(r, cv2.bitwise_or(mu8, fill), depth)
+        cv2.copyTo(d, inf, depth)                               # too close / too far pass through
+        return frame.with_depth(depth, conf)
