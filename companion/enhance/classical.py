@@ -344,7 +344,6 @@ class Consensus:
         den = cv2.boxFilter(agree, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
         out_q = q.copy()
         cv2.copyTo(cv2.max(cv2.divide(num, den, scale=255.0), q), agree, out_q)
-        q_raw = q
         # Fills: a hole (NaN, not +-inf) with >= fill_min of its 5x5 neighbours measured and the
         # farthest of them within fill_spread of the nearest takes the nearest (largest q). In
         # r = 1/d a +-inf or negative neighbour is 0 or below, so it blocks the fill (a hole
@@ -352,7 +351,7 @@ class Consensus:
         f = (self.FILL_PX, self.FILL_PX)
         kernel = np.ones(f, np.uint8)
         cnt = cv2.boxFilter(mu8, cv2.CV_32F, f, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        q_near = cv2.dilate(q_raw, kernel)
+        q_near = cv2.dilate(q, kernel)
         cv2.patchNaNs(r, math.inf)
         q_far = cv2.erode(r, kernel)
         fill = cv2.compare(cnt, 255.0 * self.fill_min, cv2.CMP_GE)
