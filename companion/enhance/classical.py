@@ -370,6 +370,7 @@ class Consensus:
         with np.errstate(divide="ignore"):
             r = np.float32(1.0) / out_q
         depth = np.full(shape, np.nan, np.float32)
-        cv2.copyTo(r, cv2.bitwise_or(mu8, fill), depth)
+        cv2.copyTo(r, fill, depth)
+        cv2.copyTo(cv2.min(r, d), mu8, depth)                 # min: 1/(1/d) may round an ulp farther
         cv2.copyTo(d, inf, depth)                               # too close / too far pass through
         return frame.with_depth(depth, conf)
