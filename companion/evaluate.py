@@ -558,7 +558,7 @@ def targets_markdown(sections, default: str) -> list[str]:
         dr, rr = d["sectors"]["dangerous_rate"], raw["sectors"]["dangerous_rate"]
         if dr is not None and rr is not None and dr > rr:
             fails.append(f"dangerous sectors {100 * dr:.1f} % vs raw {100 * rr:.1f} %")
-        for other in ("paper-depth", "fill-guided", "temporal", "photometric"):
+        for other in ("paper-depth", "fill-guided", "temporal", "photometric", "consensus"):
             if other in by:
                 worse = [band for band in BANDS if d["bands"][band]["pixels"]
                          and (d["bands"][band]["absrel"] or 0) > (by[other]["bands"][band]["absrel"] or float("inf"))]

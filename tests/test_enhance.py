@@ -40,13 +40,14 @@ def frame_of(depth: np.ndarray, t_s: float = 0.0, left=None, right=None) -> Dept
 
 def test_names_and_unknown_name():
     names = enhancer_names()
-    for n in ("none", "default", "fill-guided", "temporal", "photometric", "paper-depth", "paper-stereo", "ours"):
+    for n in ("none", "default", "fill-guided", "temporal", "photometric", "consensus", "paper-depth", "paper-stereo",
+              "ours"):
         assert n in names
     with pytest.raises(ConfigError, match="enhancer.name"):
         make_enhancer("magic", EnhancerConfig())
 
 
-@pytest.mark.parametrize("name", ["none", "fill-guided", "temporal"])
+@pytest.mark.parametrize("name", ["none", "fill-guided", "temporal", "consensus"])
 def test_classical_keeps_shape_dtype_and_infinities(name):
     rng = np.random.default_rng(1)
     depth = np.full((48, 64), 3.0, np.float32) + rng.normal(0, 0.01, (48, 64)).astype(np.float32)
