@@ -90,6 +90,7 @@ class Stats:
     latencies_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
     nearest_cm: int | None = None
     last_fusion: str = "off"
+    last_fusion_acquiring: bool = False
     last_scale: float = 1.0
     stage_ms: dict = field(default_factory=dict)
 
@@ -209,6 +210,7 @@ class Daemon:
                 continue
             self.stats.stage_ms = result.timings_ms
             self.stats.last_fusion, self.stats.last_scale = result.fusion_state, result.scale
+            self.stats.last_fusion_acquiring = result.fusion_acquiring
             if result.obstacle is not None:
                 if self.pipeline.layout_kind == "fov" and (
                         autopilot != "ardupilot" or self.link.status().autopilot != "ardupilot"):
@@ -406,7 +408,8 @@ def status_line(d: Daemon) -> None:
     print(f"\r[{d.clock() - d.boot_s:6.1f} s] frames {s.frames:5d} obstacle {s.obstacle_sent:5d} "
           f"range {s.range_sent:5d} nearest {nearest:>8} latency {lat:5.1f} ms "
           f"autopilot {link.autopilot or '-'}{'' if link.alive else ' (no heartbeat)'} "
-          f"fusion {s.last_fusion} {health}   ", end="", flush=True)
+          f"fusion {s.last_fusion}{' (acquiring)' if s.last_fusion_acquiring else ''} {health}   ",
+          end="", flush=True)
 
 
 def open_recorder(cfg: Config, argv, mode: str, clock=time.monotonic):

@@ -49,6 +49,7 @@ class FrameResult:
     fusion_state: str = "off"
     scale: float = 1.0
     timings_ms: dict = field(default_factory=dict)
+    fusion_acquiring: bool = False     # fused, but corrected only where nearer until confident
 
 
 # A capture time this far after the processing time is a broken clock: accepted, it would keep
@@ -155,11 +156,12 @@ class Pipeline:
         timings["enhance"] = (t1 - t0) * 1e3
 
         exclude = None
-        fusion_state, scale = "off", 1.0
+        fusion_state, scale, acquiring = "off", 1.0, False
         if self.fusion is not None:
             fused = self.fusion.update(frame, range_sample, attitude, now_s)
             frame, exclude = fused.frame, fused.ground_mask
             fusion_state, scale = fused.state, fused.scale
+            acquiring = fused.reason.startswith("acquiring")
         t2 = time.perf_counter()
         timings["fusion"] = (t2 - t1) * 1e3
 
@@ -185,7 +187,7 @@ class Pipeline:
             self._last_sent_t_s = frame.t_s
             self._stale_announced = False
         timings["encode"] = (time.perf_counter() - t3) * 1e3
-        return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings)
+        return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings, acquiring)
 
     def _take_send_token(self, now_s: float) -> bool:
         """Rate cap at obstacle.rate_cap_hz. A bucket two tokens deep absorbs camera jitter

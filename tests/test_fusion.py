@@ -457,6 +457,36 @@ def test_a_correction_toward_farther_depth_waits_until_confident_one_toward_near
         assert np.median(res.frame.depth_m[ok] / z[ok]) == pytest.approx(1.0, abs=0.02)
 
 
+
+def test_the_pipeline_and_the_status_line_say_when_fusion_is_still_acquiring(capsys):
+    """'fused' alone read as corrected while the depth was still sent as measured (nearer-only)."""
+    from types import SimpleNamespace
+    from companion.config import load_config
+    from companion.daemon import Stats, status_line
+    from companion.pipeline import Pipeline
+    rcfg, mount, z, r = level_floor_at_2m()
+    core = Pipeline(load_config(None, {"enhancer.name": "none"}),
+                    fusion=ScaleFusion(FusionConfig(), rcfg, CameraConfig()))
+    rng = np.random.default_rng(5)
+    seen = []
+    for i in range(12):
+        t = 1.0 + 0.1 * i
+        res = core.on_frame(DepthFrame(t, camera_depth(z, 0.85, 0.0, rng, intr=HALF), HALF, mount, "test", i),
+                            Attitude(t, 0.0, 0.0), RangeSample(t, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm),
+                            t + 0.01)
+        seen.append((res.fusion_state, res.fusion_acquiring))
+    assert seen[0] == ("fused", True) and seen[-1] == ("fused", False)
+    lines = []
+    for acquiring in (True, False):
+        stats = Stats(last_fusion="fused", last_fusion_acquiring=acquiring)
+        d = SimpleNamespace(stats=stats, link=SimpleNamespace(status=lambda: SimpleNamespace(autopilot="ardupilot",
+                                                                                          alive=True)),
+                            _health=0, clock=lambda: 5.0, boot_s=0.0)
+        status_line(d)
+        lines.append(capsys.readouterr().out)
+    assert "fusion fused (acquiring)" in lines[0]
+    assert "fusion fused " in lines[1] and "acquiring" not in lines[1]
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)
