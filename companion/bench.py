@@ -540,27 +540,47 @@ def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("subpix
 FUSION_LUX = (300.0, 3.0, 0.3)
 
 
-def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 16, passes: int = 3) -> dict:
+FIT_HZ_SHOWN = 40.0
+
+
+def _restamped(inputs, fps: float):
+    """The same frames, laser samples and attitudes, timed as a camera running at ``fps``."""
+    import dataclasses
+    for i, (frame, sample, attitude, now_s, truth) in enumerate(inputs):
+        t = i / fps
+        yield (dataclasses.replace(frame, t_s=t), dataclasses.replace(sample, t_s=t),
+               dataclasses.replace(attitude, t_s=t), t + (now_s - frame.t_s), truth)
+
+
+def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 16, passes: int = 3,
+                 fps: float = 100.0, fit_hz: float = FIT_HZ_SHOWN) -> dict:
     """``ScaleFusion.update`` on the fusion measurements' yard flight (sitl.measure.fusion_inputs: the
     simulated ZED, depth 10 % long, the laser pointing down), where the ground is in view and fitted on
     every frame: what the fusion costs in flight. The full-path part's frames (a wall close ahead) are
-    rarely fitted. Rendering is not timed; each pass starts a fresh filter."""
+    rarely fitted. Then the same frames timed as a ``fps`` camera with ``fusion.fit_hz = fit_hz``
+    (the ground fitted on about one frame in three at 100 frames/s): mean, median and p99 per frame.
+    Rendering is not timed; each pass starts a fresh filter."""
     from sitl.measure import fusion_inputs
     from .config import CameraConfig, FusionConfig, RangefinderConfig
     from .fusion import ScaleFusion
     out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
-           "passes": passes, "lux": {}}
-    for lux in lux_levels:
-        inputs = list(fusion_inputs(1.10, 0.0, lux, frames, 15.0, f"{width}x{height}", seed=0))
+           "passes": passes, "rated": {"fps": fps, "fit_hz": fit_hz}, "lux": {}}
+
+    def timed(inputs, cfg):
         times, fitted = [], 0
         for _ in range(passes):
-            fusion = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+            fusion = ScaleFusion(cfg, RangefinderConfig(), CameraConfig())
             for frame, sample, attitude, now_s, _truth in inputs:
                 t0 = time.perf_counter()
                 res = fusion.update(frame, sample, attitude, now_s)
                 times.append((time.perf_counter() - t0) * 1e3)
                 fitted += res.raw_scale is not None
-        out["lux"][f"{lux:g}"] = {**stats_ms(times), "fitted_share": fitted / (frames * passes),
+        return {**stats_ms(times), "mean_ms": float(np.mean(times)), "fitted_share": fitted / (frames * passes)}
+    for lux in lux_levels:
+        inputs = list(fusion_inputs(1.10, 0.0, lux, frames, 15.0, f"{width}x{height}", seed=0))
+        every = timed(inputs, FusionConfig(fit_hz=0.0))
+        rated = timed(list(_restamped(inputs, fps)), FusionConfig(fit_hz=fit_hz))
+        out["lux"][f"{lux:g}"] = {**every, "rated": rated,
                                   "measured_share": float(np.mean([np.isfinite(f.depth_m).mean()
                                                                    for f, *_ in inputs]))}
     return out
@@ -585,6 +605,8 @@ def flat_summary(res: dict) -> dict:
         "uvc_match_fps": default_uvc.get("fps"),
         "rss_growth_mb": full.get("rss_growth_mb"),
         "fusion_ground_p50_ms": {lux: v["p50_ms"] for lux, v in (fus.get("lux") or {}).items()} or None,
+        "fusion_fit_rate_mean_ms": {lux: v["rated"]["mean_ms"] for lux, v in (fus.get("lux") or {}).items()
+                                    if v.get("rated")} or None,
         "stages": {k: {"p50_ms": v["p50_ms"], "p99_ms": v["p99_ms"]} for k, v in (full.get("stages") or {}).items()},
     }
 
@@ -654,9 +676,15 @@ def table(res: dict) -> str:
     fus = res.get("fusion")
     if fus:
         lines.append(f"fusion with the ground in view ({fus['scene']}, {fus['frames']} frames x {fus['passes']}):")
+        rated = fus.get("rated") or {}
         for lux, v in fus["lux"].items():
             lines.append(f"  {lux:>5s} lux: {_f(v['p50_ms'])} ms median (p99 {_f(v['p99_ms'])}), ground fitted on "
                          f"{100 * v['fitted_share']:.0f} % of frames, {100 * v['measured_share']:.0f} % of pixels with depth")
+            if v.get("rated"):
+                r = v["rated"]
+                lines.append(f"             at {_f(rated.get('fps'), '{:.0f}')} frames/s with fusion.fit_hz = "
+                             f"{_f(rated.get('fit_hz'), '{:g}')}: {_f(r['mean_ms'])} ms mean, {_f(r['p50_ms'])} "
+                             f"median (p99 {_f(r['p99_ms'])}), fitted on {100 * r['fitted_share']:.0f} % of frames")
         lines.append("")
     lines.append("headline: " + ", ".join(f"{k} {_f(v) if isinstance(v, float) else v}" for k, v in s.items()
                                          if k not in ("stages", "cpu")))

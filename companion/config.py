@@ -140,6 +140,9 @@ class FusionConfig:
     max_scale_error: float = setting(0.35, "scale corrections beyond this fraction are refused", lo=0.01,
                                      hi=1.0)
     ground_reject: bool = setting(True, "remove pixels on the predicted ground plane from obstacles")
+    fit_hz: float = setting(0.0, "fit the ground at most this often, per second (0 = every frame); between "
+                                 "fits the last estimate is applied and the ground plane follows the laser and "
+                                 "the attitude (docs/hardware.md)", lo=0.0, hi=1000.0)
 
 
 @dataclass(frozen=True)

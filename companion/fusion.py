@@ -118,14 +118,19 @@ MIN_GROUND_MEASURED = 0.01  # share of the near field's ground pixels with depth
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
 
+LEVEL_DOWN = np.array([0.0, 0.0, 1.0])
+
+
 def ground_plane_camera(range_m: float, roll_rad: float, pitch_rad: float, laser_pos_b: np.ndarray,
-                        mount: Mount) -> tuple[np.ndarray, float]:
+                        mount: Mount, n_level: np.ndarray = LEVEL_DOWN) -> tuple[np.ndarray, float]:
     """Level ground seen by a downward laser, as ``(n_cam, d_m)`` with ``n_cam . X_cam = d_m``.
 
     ``n_cam`` is the unit down-normal in the camera frame, ``d_m`` the camera's height above the
-    ground along it (positive when the camera is above the ground).
+    ground along it (positive when the camera is above the ground). ``n_level``: the ground's normal
+    in the yaw-free levelled frame when it is not level (a slope found by an earlier fit); the plane
+    still passes through the laser's spot.
     """
-    n_b = level_from_body(roll_rad, pitch_rad).T @ np.array([0.0, 0.0, 1.0])
+    n_b = level_from_body(roll_rad, pitch_rad).T @ n_level
     hit_b = laser_pos_b + range_m * np.array([0.0, 0.0, 1.0])
     cam_b = np.array([mount.x_m, mount.y_m, mount.z_m])
     r_bc = body_from_camera(mount)
@@ -417,12 +422,18 @@ class ScaleFusion:
         self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame
         self._ground_problem: str | None = None     # why the last frame had no ground fit, if not "not in view"
         self._scratch_bufs: list[np.ndarray] | None = None
+        # fusion.fit_hz: between two ground fits a frame reuses the last fit's outcome and slope.
+        self._fit_t_s: float | None = None            # capture time of the last ground fit attempted
+        self._fit_outcome: tuple[str, str] = ("unfused", "no estimate")   # (state, reason) it gave
+        self._ground_n_level = LEVEL_DOWN                 # the ground normal it used (levelled frame)
+        self._fit_tilt_deg: float | None = None
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
         self._scatter2 = FRAME_FLOOR ** 2
         self._too_noisy = False
         self._ranges.clear()
+        self._fit_t_s = None
 
     # --- public -----------------------------------------------------------------------------
     def update(self, frame: DepthFrame, range_sample: RangeSample | None, attitude: Attitude | None,
@@ -451,23 +462,48 @@ class ScaleFusion:
         raw, z_pred_full, inliers = None, None, 0
         self.last_tilt_deg = None
         self._ground_problem = None
+        between_fits = fitted = False
         if problem is None:
             if self.rcfg.orientation == "down":
-                n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, frame.mount)
+                between_fits = self._between_fits(frame.t_s)
+                n_level = self._ground_n_level if between_fits else LEVEL_DOWN
+                n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, frame.mount, n_level)
                 if d_m > 0.0:
-                    hit_c = laser_hit_camera(range_m, self.laser_pos_b, frame.mount)
                     xn, yn = self._normalised_rays(intr, h, w)
-                    raw, (n_cam, d_m) = self._fit_ground(depth, xn, yn, n_cam, d_m, hit_c)
+                    if not between_fits:
+                        hit_c = laser_hit_camera(range_m, self.laser_pos_b, frame.mount)
+                        level_n = n_cam
+                        raw, (n_cam, d_m) = self._fit_ground(depth, xn, yn, n_cam, d_m, hit_c)
+                        fitted = True
+                        # The slope found, kept in the levelled frame for the frames until the next fit.
+                        self._ground_n_level = LEVEL_DOWN if n_cam is level_n else (
+                            level_from_body(roll, pitch) @ body_from_camera(frame.mount) @ n_cam)
+                        self._fit_tilt_deg = self.last_tilt_deg
+                    else:
+                        self.last_tilt_deg = self._fit_tilt_deg
                     z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn, out=self._scratch((h, w))[3])
+                elif between_fits:
+                    between_fits = False          # the plane is behind the camera now: say why, as a fit would
             else:
                 raw = self._fit_forward(depth, frame.mount, intr, range_m)
-            if raw is None:
+            if raw is None and not between_fits:
                 problem = (self._ground_problem or "ground not in view") if self.rcfg.orientation == "down" \
                     else "beam not measured"
-            else:
+            elif raw is not None:
                 inliers = raw.inliers
 
-        state, reason = self._advance(raw, problem, now_s)
+        if between_fits:
+            # No new evidence: the last fit's verdict stands, the estimate it left is applied (its
+            # confidence decaying by age as always), and the filter does not step.
+            state, reason = self._fit_outcome
+            if self._applied(now_s) is None and state in ("fused", "holding"):
+                state, reason = "unfused", "no estimate"
+        else:
+            state, reason = self._advance(raw, problem, now_s)
+            if fitted:                            # a failed fit counts too: it cost the same
+                self._fit_t_s, self._fit_outcome = frame.t_s, (state, reason)
+            else:
+                self._fit_t_s = None              # a laser or attitude problem: the next good frame fits
         est = self._applied(now_s)
         scatter = math.sqrt(self._scatter2)
         # Hysteresis: once refused, the ground must settle to half the limit before it is trusted again.
@@ -490,6 +526,15 @@ class ScaleFusion:
         if z_pred_full is not None:
             mask = self._ground_mask(depth, z_pred_full, est)
         return self._finish(frame, est, state, reason, mask, raw, inliers, nearer_only)
+
+    def _between_fits(self, t_s: float) -> bool:
+        """True when this frame comes too soon after the last ground fit for ``fusion.fit_hz``. The
+        10 % tolerance keeps a jittery camera at the rate itself fitting every frame."""
+        hz = self.cfg.fit_hz
+        if hz <= 0.0 or self._fit_t_s is None or self._est is None:
+            return False
+        dt = t_s - self._fit_t_s
+        return 0.0 <= dt < 0.9 / hz
 
     # --- laser ------------------------------------------------------------------------------
     def _laser_at(self, sample: RangeSample | None, frame_t_s: float, now_s: float) -> tuple[str | None, float]:

@@ -5,6 +5,7 @@
     python -m sitl.measure wall       # approach-wall stopping distances at 0.1, 0.3, 3, 30 lux [--camera uvc]
     python -m sitl.measure fusion     # laser-scale fusion vs a camera scaled 10-20 % wrong (docs/hardware.md)
     python -m sitl.measure floor      # what any ground-referenced scale correction inherits from the camera
+    python -m sitl.measure fitrate    # fusion at 100 frames/s: ground fitted every frame vs fusion.fit_hz 40
     python -m sitl.measure all --json OUT
 
 ``depth_stats`` is the yardstick for the comparison: hole fraction, the left band the matcher
@@ -290,6 +291,71 @@ def measure_fusion(lux_levels=(300.0, 3.0), frames: int = 60, cameras=CAMERA_PAT
     return rows
 
 
+FIT_RATE_CASES = ((300.0, 1.20, 0.0), (300.0, 0.85, 0.0), (3.0, 1.20, 0.04), (3.0, 0.85, 0.0), (3.0, 1.10, 0.0),
+                  (1.0, 0.90, 0.0))
+
+
+def _dangerous_sectors(pred_cm: np.ndarray, true_cm: np.ndarray, max_cm: int) -> tuple[int, int]:
+    """(dangerous, truth-obstacle) sector counts, as companion.evaluate counts them."""
+    p, t = pred_cm.astype(np.int64), true_cm.astype(np.int64)
+    obstacle = (t != 65535) & (t <= max_cm)
+    far = (p == max_cm + 1) | ((p <= max_cm) & (p - t > np.maximum(0.1 * t, 30.0)))
+    return int(np.count_nonzero(obstacle & far)), int(np.count_nonzero(obstacle))
+
+
+def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.0, fit_hz: float = 40.0,
+                    seconds: float = 4.0, resolution: str = "640x360", seed: int = 0, camera: str = "zed") -> dict:
+    """The fusion flight at ``fps`` with the ground fitted on every frame and with ``fusion.fit_hz``,
+    on the same rendered frames: error, fusion time and dangerous sectors (the 72 sectors of the fused
+    depth, ground mask applied, against those of the true depth) for each."""
+    import dataclasses
+    from companion.config import CameraConfig, FusionConfig, ObstacleConfig, RangefinderConfig
+    from companion.fusion import ScaleFusion
+    from companion.geometry import make_layout, obstacle_distances_cm
+    frames = int(round(seconds * fps))
+    inputs = list(fusion_inputs(scale, offset_m, lux, frames, fps, resolution, seed, None, camera))
+    ocfg = ObstacleConfig()
+    layout = make_layout("fov", [(inputs[0][0].intrinsics, inputs[0][0].mount)])
+    truth_cm = [obstacle_distances_cm(truth, f.intrinsics, f.mount, a.roll_rad, a.pitch_rad, layout, ocfg)
+                for f, _, a, _, truth in inputs]
+    two_s = int(round(2.0 * fps))
+    row = {"camera": camera, "scale": scale, "offset_m": offset_m, "lux": lux, "fps": fps, "frames": frames}
+    for label, hz in (("every_frame", 0.0), (f"fit_hz_{fit_hz:g}", fit_hz)):
+        fusion = ScaleFusion(dataclasses.replace(FusionConfig(), fit_hz=hz), RangefinderConfig(), CameraConfig())
+        farther, ms, fits, dangerous, obstacles, scales = [], [], 0, 0, 0, []
+        for (frame, sample, att, now_s, truth), t_cm in zip(inputs, truth_cm):
+            t0 = time.perf_counter()
+            res = fusion.update(frame, sample, att, now_s)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            fits += res.raw_scale is not None
+            scales.append(res.scale)
+            farther.append((depth_ratio(res.frame.depth_m, truth) - 1.0) * 100.0)
+            p_cm = obstacle_distances_cm(res.frame.depth_m, frame.intrinsics, frame.mount, att.roll_rad,
+                                         att.pitch_rad, layout, ocfg, exclude_mask=res.ground_mask)
+            d, n = _dangerous_sectors(p_cm, t_cm, ocfg.max_distance_cm)
+            dangerous, obstacles = dangerous + d, obstacles + n
+        err = [abs(f) for f in farther]
+        late = frames > two_s
+        row[label] = {"fits": fits, "fusion_ms_mean": round(float(np.mean(ms)), 2),
+                      "fusion_ms_p50": round(float(np.median(ms)), 2),
+                      "fusion_ms_p99": round(float(np.percentile(ms, 99)), 2),
+                      "err_pct_max_after_2s": round(max(err[two_s:]), 2) if late else None,
+                      "farther_pct_max_after_2s": round(max(0.0, max(farther[two_s:])), 2) if late else None,
+                      "within_2pct_from_s": next((round(i / fps, 2) for i in range(frames) if max(err[i:]) < 2.0),
+                                                 None),
+                      "scale_std_after_2s": round(float(np.std(scales[two_s:])), 5) if late else None,
+                      "dangerous_sectors": dangerous, "truth_obstacle_sectors": obstacles}
+    return row
+
+
+def measure_fit_rate(cases=FIT_RATE_CASES, fps: float = 100.0, fit_hz: float = 40.0) -> list[dict]:
+    rows = []
+    for lux, scale, off in cases:
+        rows.append(fit_rate_flight(scale, off, lux, fps, fit_hz))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    return rows
+
+
 def true_ground(cam, state, truth_m: np.ndarray, tol_m: float = 0.02) -> np.ndarray:
     """bool HxW: the pixels of ``cam`` at ``state`` whose exact depth lands on the level ground (world
     height within ``tol_m`` of 0, NED z = 0)."""
@@ -359,7 +425,7 @@ def measure_floor(lux_levels=(300.0, 3.0), frames: int = 60, cameras=CAMERA_PATH
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl.measure")
-    ap.add_argument("what", choices=("fps", "zed", "wall", "fusion", "floor", "all"))
+    ap.add_argument("what", choices=("fps", "zed", "wall", "fusion", "floor", "fitrate", "all"))
     ap.add_argument("--json", metavar="OUT")
     ap.add_argument("--autopilot", default="ardupilot", choices=("ardupilot", "px4"))
     ap.add_argument("--camera", action="append", choices=CAMERA_PATHS,
@@ -376,6 +442,8 @@ def main(argv: list[str] | None = None) -> int:
         res["fusion"] = measure_fusion(cameras=tuple(a.camera or CAMERA_PATHS))
     if a.what in ("floor", "all"):
         res["floor"] = measure_floor(cameras=tuple(a.camera or CAMERA_PATHS))
+    if a.what in ("fitrate", "all"):
+        res["fitrate"] = measure_fit_rate()
     text = json.dumps(res, indent=1)
     print(text)
     if a.json:

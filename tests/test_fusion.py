@@ -487,6 +487,56 @@ def test_the_pipeline_and_the_status_line_say_when_fusion_is_still_acquiring(cap
     assert "fusion fused (acquiring)" in lines[0]
     assert "fusion fused " in lines[1] and "acquiring" not in lines[1]
 
+
+@pytest.mark.parametrize("slope_deg", [0.0, 8.0])
+def test_fit_rate_applies_the_last_estimate_and_slope_between_fits(slope_deg):
+    """fusion.fit_hz: a 100 frames/s camera fitted at most 40 times a second. Between fits the last
+    fit's verdict and estimate stand (the filter does not step) and the ground plane follows the
+    laser and the attitude with the slope last found, so the ground mask stays the fitted one's."""
+    world = lambda t: World(1e6, [(5.0 - 1.5 * t, 6.0 - 1.5 * t, -0.6, 0.4, 0.7)], slope_deg)
+    every = run_flight(1.15, 0.0, seconds=1.0, fps=100.0, world_fn=world)
+    rated = run_flight(1.15, 0.0, seconds=1.0, fps=100.0, world_fn=world, fcfg=FusionConfig(fit_hz=40.0))
+    assert sum(r.raw_scale is not None for _, r, _, _ in every) == 100
+    fitted = [i for i, (_, r, _, _) in enumerate(rated) if r.raw_scale is not None]
+    assert 30 <= len(fitted) <= 36 and fitted[0] == 0
+    assert all(b - a <= 3 for a, b in zip(fitted, fitted[1:]))            # 30 ms apart at most
+    mount = Mount(pitch_deg=-10.0, x_m=0.1)
+    last, box_as_ground = None, {"every": [], "between": []}
+    for i, ((t, r, z, _), (_, e, _, _)) in enumerate(zip(rated, every)):
+        # Obstacle pixels (the box) the ground mask would remove: the mask's dangerous error.
+        alt, roll, pitch, _ = flight(t)
+        floor = true_depth(World(1e6, [], slope_deg), HALF, mount, alt, roll, pitch)
+        box = np.isfinite(z) & (np.abs(z - floor) >= 1e-3 * np.maximum(z, 1.0))
+        box_as_ground["every"].append(np.count_nonzero(e.ground_mask & box))
+        if i in fitted:
+            last = r
+            continue
+        assert r.ground_px == 0 and r.state == last.state and r.reason == last.reason
+        assert r.scale == last.scale and r.offset_m == last.offset_m
+        box_as_ground["between"].append(np.count_nonzero(r.ground_mask & box))
+    # Between fits the carried plane removes no more of the box than fitting every frame does.
+    assert max(box_as_ground["between"]) <= 1.1 * max(box_as_ground["every"]) + 10
+    assert np.mean(box_as_ground["between"]) <= 1.05 * np.mean(box_as_ground["every"]) + 5
+    for res in (every[-1][1], rated[-1][1]):
+        assert res.state == "fused" and scale_error(res.frame.depth_m, every[-1][2]) < 0.02
+
+
+def test_fit_rate_fits_again_at_once_after_a_laser_problem():
+    rcfg, mount, z, r = level_floor_at_2m()
+    fusion = ScaleFusion(FusionConfig(fit_hz=40.0), rcfg, CameraConfig())
+    rng = np.random.default_rng(3)
+
+    def frame(t, laser=True):
+        cam = camera_depth(z, 1.1, 0.0, rng, intr=HALF)
+        sample = RangeSample(t, int(round(r * 100)), rcfg.min_cm, rcfg.max_cm) if laser else None
+        return fusion.update(DepthFrame(t, cam, HALF, mount, "test", int(t * 100)), sample, Attitude(t, 0.0, 0.0),
+                             t + 0.005)
+    assert frame(1.00).raw_scale is not None
+    assert frame(1.01).raw_scale is None                   # 10 ms later: between fits
+    held = frame(1.02, laser=False)
+    assert held.state == "holding" and held.reason == "laser missing"
+    assert frame(1.03).raw_scale is not None               # the laser is back: fitted at once
+
 # --- health and fall-backs ------------------------------------------------------------------------
 def test_laser_dropout_holds_then_unfused_never_worse():
     fcfg = FusionConfig(hold_s=1.0)

@@ -127,3 +127,14 @@ def test_hovering_near_the_brick_wall_at_3_lux_the_wall_is_not_fitted_as_ground(
         else:
             assert abs(res.raw_scale - 1.0) < 0.04, (i, wall_m, res.raw_scale)
     assert refused >= 3                                   # at 2.3 m there is next to no ground at all
+
+
+def test_the_fit_rate_measurement_compares_the_same_frames_both_ways():
+    """sitl.measure fitrate: at 100 frames/s with fusion.fit_hz = 40 the ground is fitted on frames
+    0, 3, 6, 9 (0.9 / 40 s = 22.5 ms apart at least); every frame otherwise; sectors are counted."""
+    from sitl.measure import fit_rate_flight
+    row = fit_rate_flight(1.2, 0.0, 300.0, fps=100.0, fit_hz=40.0, seconds=0.1, resolution="320x180")
+    every, rated = row["every_frame"], row["fit_hz_40"]
+    assert row["frames"] == 10 and every["fits"] == 10 and rated["fits"] == 4
+    assert every["truth_obstacle_sectors"] == rated["truth_obstacle_sectors"] > 0
+    assert every["err_pct_max_after_2s"] is None             # a flight shorter than 2 s
