@@ -118,7 +118,8 @@ MIN_GROUND_MEASURED = 0.01  # share of the near field's ground pixels with depth
 RANGE_HISTORY = 16          # laser samples kept to interpolate to the frame's capture time
 
 
-LEVEL_DOWN = np.array([0.0, 0.0, 1.0])
+LEVEL_DOWN = np.array([0.0, 0.0, 1.0])       # the level ground's down-normal (levelled frame)
+LEVEL_DOWN.setflags(write=False)
 
 
 def ground_plane_camera(range_m: float, roll_rad: float, pitch_rad: float, laser_pos_b: np.ndarray,
