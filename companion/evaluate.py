@@ -406,12 +406,17 @@ def markdown_table(title: str, results: list[dict]) -> list[str]:
         lines.append("| " + " | ".join(
             [f"`{r['model']}`"] + [_fmt(b[k]["absrel"]) for k in BANDS] +
             [_fmt(b[k]["coverage"], pct=True) for k in BANDS] +
-            [_fmt(d_all, pct=True), _fmt(s["mean_error_cm"], 1), _fmt(s["dangerous_rate"], pct=True),
+            [_fmt(d_all, pct=True), _fmt(s["mean_error_cm"], 1),
+             # the count too: on a few hundred sectors one or two decide a comparison
+             _fmt(s["dangerous_rate"], pct=True) + (f" ({s['dangerous']})" if s.get("dangerous") is not None else ""),
              _fmt(s["false_obstacle_rate"], pct=True), _fmt(s["unknown_rate"], pct=True),
              f"{np.mean(scr):.1f} ({len(scr)}/{len(r['screen'])})" if r["screen"] else "–",
              _fmt(r["ms_per_frame"], 1)]) + " |")
     pix = results[0]["bands"] if results else {}
-    lines += ["", "Ground-truth pixels per band: " + ", ".join(f"{k}: {pix[k]['pixels']}" for k in BANDS), ""]
+    sec = results[0]["sectors"] if results else {}
+    lines += ["", "Ground-truth pixels per band: " + ", ".join(f"{k}: {pix[k]['pixels']}" for k in BANDS)
+              + (f"; sectors with an obstacle in the truth: {sec['truth_obstacle_sectors']} (dangerous % of these, "
+                 f"count in brackets)" if sec.get("truth_obstacle_sectors") is not None else ""), ""]
     return lines
 
 
