@@ -311,7 +311,7 @@ class Consensus:
         d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
         shape = d.shape
         # cv2 masks (0/255) and masked copies throughout: numpy's masked assignment branches per
-        # pixel (~5 ns each), a third of this enhancer's time when it was written that way.
+        # pixel (~5 ns each on scattered masks).
         mu8 = cv2.inRange(d, 1e-30, float(np.finfo(np.float32).max))        # 255 = measured
         if not cv2.countNonZero(mu8):
             return finish(frame, np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32), self.cfg)
