@@ -420,14 +420,13 @@ class ScaleFusion:
         self._rays_key = None
         self._rays: tuple[np.ndarray, np.ndarray] | None = None
         self.counts = {s: 0 for s in STATES}
-        self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame
+        self.last_tilt_deg: float | None = None   # ground tilt from level found on the last frame (None: no fit)
         self._ground_problem: str | None = None     # why the last frame had no ground fit, if not "not in view"
         self._scratch_bufs: list[np.ndarray] | None = None
         # fusion.fit_hz: between two ground fits a frame reuses the last fit's outcome and slope.
         self._fit_t_s: float | None = None            # capture time of the last ground fit attempted
         self._fit_outcome: tuple[str, str] = ("unfused", "no estimate")   # (state, reason) it gave
         self._ground_n_level = LEVEL_DOWN                 # the ground normal it used (levelled frame)
-        self._fit_tilt_deg: float | None = None
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
@@ -479,9 +478,6 @@ class ScaleFusion:
                         # The slope found, kept in the levelled frame for the frames until the next fit.
                         self._ground_n_level = LEVEL_DOWN if n_cam is level_n else (
                             level_from_body(roll, pitch) @ body_from_camera(frame.mount) @ n_cam)
-                        self._fit_tilt_deg = self.last_tilt_deg
-                    else:
-                        self.last_tilt_deg = self._fit_tilt_deg
                     z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn, out=self._scratch((h, w))[3])
                 elif between_fits:
                     between_fits = False          # the plane is behind the camera now: say why, as a fit would
@@ -497,8 +493,6 @@ class ScaleFusion:
             # No new evidence: the last fit's verdict stands, the estimate it left is applied (its
             # confidence decaying by age as always), and the filter does not step.
             state, reason = self._fit_outcome
-            if self._applied(now_s) is None and state in ("fused", "holding"):
-                state, reason = "unfused", "no estimate"
         else:
             state, reason = self._advance(raw, problem, now_s)
             if fitted:                            # a failed fit counts too: it cost the same
@@ -506,6 +500,8 @@ class ScaleFusion:
             else:
                 self._fit_t_s = None              # a laser or attitude problem: the next good frame fits
         est = self._applied(now_s)
+        if between_fits and est is None and state in ("fused", "holding"):
+            state, reason = "unfused", "no estimate"     # the held estimate ran out since that fit
         scatter = math.sqrt(self._scatter2)
         # Hysteresis: once refused, the ground must settle to half the limit before it is trusted again.
         # Hovering near a wall at 3 lux its base gave consistent fits 10-30 % short that dipped just

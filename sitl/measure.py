@@ -295,14 +295,6 @@ FIT_RATE_CASES = ((300.0, 1.20, 0.0), (300.0, 0.85, 0.0), (3.0, 1.20, 0.04), (3.
                   (1.0, 0.90, 0.0))
 
 
-def _dangerous_sectors(pred_cm: np.ndarray, true_cm: np.ndarray, max_cm: int) -> tuple[int, int]:
-    """(dangerous, truth-obstacle) sector counts, as companion.evaluate counts them."""
-    p, t = pred_cm.astype(np.int64), true_cm.astype(np.int64)
-    obstacle = (t != 65535) & (t <= max_cm)
-    far = (p == max_cm + 1) | ((p <= max_cm) & (p - t > np.maximum(0.1 * t, 30.0)))
-    return int(np.count_nonzero(obstacle & far)), int(np.count_nonzero(obstacle))
-
-
 def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.0, fit_hz: float = 40.0,
                     seconds: float = 4.0, resolution: str = "640x360", seed: int = 0, camera: str = "zed") -> dict:
     """The fusion flight at ``fps`` with the ground fitted on every frame and with ``fusion.fit_hz``,
@@ -310,6 +302,7 @@ def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.
     depth, ground mask applied, against those of the true depth) for each."""
     import dataclasses
     from companion.config import CameraConfig, FusionConfig, ObstacleConfig, RangefinderConfig
+    from companion.evaluate import SectorSums
     from companion.fusion import ScaleFusion
     from companion.geometry import make_layout, obstacle_distances_cm
     frames = int(round(seconds * fps))
@@ -322,7 +315,7 @@ def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.
     row = {"camera": camera, "scale": scale, "offset_m": offset_m, "lux": lux, "fps": fps, "frames": frames}
     for label, hz in (("every_frame", 0.0), (f"fit_hz_{fit_hz:g}", fit_hz)):
         fusion = ScaleFusion(dataclasses.replace(FusionConfig(), fit_hz=hz), RangefinderConfig(), CameraConfig())
-        farther, ms, fits, dangerous, obstacles, scales = [], [], 0, 0, 0, []
+        farther, ms, fits, scales, sectors = [], [], 0, [], SectorSums()
         for (frame, sample, att, now_s, truth), t_cm in zip(inputs, truth_cm):
             t0 = time.perf_counter()
             res = fusion.update(frame, sample, att, now_s)
@@ -332,8 +325,7 @@ def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.
             farther.append((depth_ratio(res.frame.depth_m, truth) - 1.0) * 100.0)
             p_cm = obstacle_distances_cm(res.frame.depth_m, frame.intrinsics, frame.mount, att.roll_rad,
                                          att.pitch_rad, layout, ocfg, exclude_mask=res.ground_mask)
-            d, n = _dangerous_sectors(p_cm, t_cm, ocfg.max_distance_cm)
-            dangerous, obstacles = dangerous + d, obstacles + n
+            sectors.add(p_cm, t_cm, ocfg.max_distance_cm)
         err = [abs(f) for f in farther]
         late = frames > two_s
         row[label] = {"fits": fits, "fusion_ms_mean": round(float(np.mean(ms)), 2),
@@ -344,7 +336,7 @@ def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.
                       "within_2pct_from_s": next((round(i / fps, 2) for i in range(frames) if max(err[i:]) < 2.0),
                                                  None),
                       "scale_std_after_2s": round(float(np.std(scales[two_s:])), 5) if late else None,
-                      "dangerous_sectors": dangerous, "truth_obstacle_sectors": obstacles}
+                      "dangerous_sectors": sectors.dangerous, "truth_obstacle_sectors": sectors.truth_obstacle}
     return row
 
 
