@@ -210,6 +210,7 @@ class _Scratch:
         self.fe, self.ff = f32(), f32()
         self.take, self.u8 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
         self.m1, self.m2 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
+        self.flag = np.empty(blk, np.bool_)
         self.r_floor = np.full(blk, np.finfo(np.float32).tiny, np.float32)   # range > 0
 
 
@@ -330,6 +331,29 @@ def _approx_arctan2(y: np.ndarray, x: np.ndarray, out: np.ndarray, t: np.ndarray
     return out
 
 
+# cv2.phase (OpenCV's SIMD atan2) is within 1.67e-4 rad with this machine's OpenCV 5.1 (measured
+# over 4e7 directions). Pixels closer than the margin to an element boundary take np.arctan2's element
+# instead; the margin covers the phase's error plus float32 rounding of f (< 1e-5 elements). Another
+# build (NEON on a Jetson) may differ, so the phase is checked once against float64 arctan2 and the
+# polynomial is used if it is off by more than _PHASE_ERROR_RAD anywhere on the check grid.
+_PHASE_ERROR_RAD = 1.75e-4
+_PHASE_MARGIN_RAD = 1.5 * _PHASE_ERROR_RAD
+_PHASE_OK: bool | None = None
+
+
+def _phase_is_accurate() -> bool:
+    global _PHASE_OK
+    if _PHASE_OK is None:
+        th = np.linspace(-math.pi, math.pi, 200_003)
+        mag = np.exp(np.linspace(-4.0, 8.0, th.size))[::-1]
+        x, y = (mag * np.cos(th)).astype(np.float32), (mag * np.sin(th)).astype(np.float32)
+        got = cv2.phase(x.reshape(1, -1), y.reshape(1, -1)).ravel().astype(np.float64)
+        exact = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+        err = np.abs((got - exact + math.pi) % (2 * math.pi) - math.pi)
+        _PHASE_OK = bool(np.all(np.isfinite(got)) and err.max() <= _PHASE_ERROR_RAD)
+    return _PHASE_OK
+
+
 class _TableBuilder:
     """Per-pixel tables for one (camera, mount, attitude, layout, band), built block by block."""
 
@@ -357,6 +381,13 @@ class _TableBuilder:
         self.scale = math.degrees(1.0) / layout.increment_deg
         self.px4 = layout.kind == "px4"
         self.nbins, self.lo_cm = nbins, cfg.min_distance_cm
+        # cv2.phase of the negated direction is bearing + pi in [0, 2 pi): continuous across the
+        # layout, and f = phase * scale + (36 - pi * scale) without a wrap. Negation is exact.
+        self.xn = (-self.x[0], -self.x[1])
+        self.yn = (-self.y[0], -self.y[1])
+        self.phase_off = _F(COUNT / 2.0 - math.pi * self.scale)
+        self.margin = _F(_PHASE_MARGIN_RAD * self.scale)    # element units
+        self.fast_bearing = _phase_is_accurate()
 
     def _coordinate(self, bearing_rad: np.ndarray, out: np.ndarray) -> np.ndarray:
         """f = bearing / increment + 36 in float32, one rounding per step (no FMA: reproducible)."""
@@ -364,34 +395,71 @@ class _TableBuilder:
         out += _F(COUNT / 2.0)
         return out
 
-    def block(self, w: _Scratch, r0: int, r1: int, t: _Tables) -> None:
-        n = r1 - r0
-        k100, r_band, base = t.k100[r0:r1], t.r_band[r0:r1], t.base[r0:r1]
-        x100 = _outer(self.x[0][r0:r1], self.x[1], w.fa[:n])
-        y100 = _outer(self.y[0][r0:r1], self.y[1], w.fb[:n])
-        # numpy, not cv2.magnitude / cv2.addWeighted: those round differently in their SIMD body and
-        # scalar tail, and where the tail falls depends on OpenCV's thread split, so the tables
-        # differed by an ulp from run to run (and a floor() at a whole number with them).
-        np.multiply(x100, x100, out=k100)
-        k100 += np.multiply(y100, y100, out=w.fe[:n])
-        np.sqrt(k100, out=k100)
-        # Only whole parts of the element coordinate f = bearing / increment + 36 are used. np.arctan2
-        # is most of the table's cost without AVX-512 (scalar libm), so the bearing comes from a
-        # polynomial first, and pixels whose f lies within _NEAR_BOUNDARY of a whole number (the
-        # polynomial is off by < 2e-5 there) get np.arctan2's value: the tables are the same bit for bit.
+    def _exact_elements(self, y100: np.ndarray, x100: np.ndarray) -> np.ndarray:
+        """floor(clip(f)) from numpy's arctan2: the definition both fast bearings reproduce bit for bit."""
+        f = np.multiply(np.arctan2(y100, x100), _F(self.scale))
+        f += _F(COUNT / 2.0)
+        if self.px4:  # full circle: a bearing exactly 180 degrees from mid is element 0
+            np.subtract(f, _F(COUNT), out=f, where=f >= COUNT)
+        return np.floor(np.clip(f, -0.5, COUNT + 0.5, out=f), out=f)
+
+    def _elements_phase(self, w: _Scratch, n: int, xn: np.ndarray, yn: np.ndarray, k100: np.ndarray) -> np.ndarray:
+        """Element index per pixel (floored, -1 and 72 outside) from cv2.phase of the negated direction:
+        bearing + pi in [0, 2 pi), one SIMD pass, within _PHASE_ERROR_RAD."""
+        f = cv2.phase(xn, yn, angle=w.fc[:n])
+        f *= self.scale
+        f += self.phase_off
+        e = np.floor(f, out=w.fd[:n])
+        np.subtract(f, e, out=f)                         # fraction of the element coordinate, [0, 1)
+        # Pixels within the phase's error of a boundary (|fraction - 1/2| > 1/2 - margin), and rays
+        # with no bearing (straight up or down: phase(0, 0) = 0), get np.arctan2's element.
+        cv2.absdiff(f, 0.5, dst=f)
+        near = np.flatnonzero(np.greater(f, _F(0.5) - self.margin, out=w.flag[:n]))   # bool: fast path
+        if cv2.minMaxLoc(k100)[0] == 0.0:
+            near = np.union1d(near, np.flatnonzero(k100.ravel() == 0.0))
+        np.clip(e, -1.0, float(COUNT), out=e)
+        if near.size:
+            e.ravel()[near] = self._exact_elements(-yn.ravel()[near], -xn.ravel()[near])
+        return e
+
+    def _elements_polynomial(self, w: _Scratch, n: int, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
+        """The same from a float32 polynomial (for an OpenCV whose phase fails the accuracy check):
+        np.arctan2 where f lies within _NEAR_BOUNDARY of a whole number (the polynomial is off by
+        < 2e-5 there). xn and yn are overwritten."""
+        x100 = np.negative(xn, out=xn)
+        y100 = np.negative(yn, out=yn)
         a = _approx_arctan2(y100, x100, w.fc[:n], w.fe[:n], w.ff[:n], w.m1[:n], w.m2[:n])
         f = self._coordinate(a, w.fd[:n])
         np.subtract(f, np.rint(f, out=w.fe[:n]), out=w.fe[:n])
         near = np.flatnonzero(np.abs(w.fe[:n], out=w.fe[:n]) < _NEAR_BOUNDARY)
         if near.size:
             a.ravel()[near] = np.arctan2(y100.ravel()[near], x100.ravel()[near])
-        f = self._coordinate(a, a)
-        if self.px4:  # full circle: a bearing exactly 180 degrees from mid is element 0
+        f = self._coordinate(a, w.fd[:n])
+        if self.px4:
             over = cv2.compare(f, float(COUNT), cv2.CMP_GE, dst=w.u8[:n])
             cv2.subtract(f, float(COUNT), dst=f, mask=over)
         np.clip(f, -0.5, COUNT + 0.5, out=f)
-        np.floor(f, out=f)                              # rows -1 and 72: outside, left and right
-        cv2.addWeighted(f, float(self.nbins), f, 0.0, float(self.nbins - self.lo_cm), dst=base)
+        return np.floor(f, out=f)                        # rows -1 and 72: outside, left and right
+
+    def block(self, w: _Scratch, r0: int, r1: int, t: _Tables) -> None:
+        n = r1 - r0
+        k100, r_band, base = t.k100[r0:r1], t.r_band[r0:r1], t.base[r0:r1]
+        xn = _outer(self.xn[0][r0:r1], self.xn[1], w.fa[:n])       # minus the levelled direction
+        yn = _outer(self.yn[0][r0:r1], self.yn[1], w.fb[:n])
+        # numpy, not cv2.magnitude / cv2.addWeighted: those round differently in their SIMD body and
+        # scalar tail, and where the tail falls depends on OpenCV's thread split, so the tables
+        # differed by an ulp from run to run (and a floor() at a whole number with them).
+        np.multiply(xn, xn, out=k100)
+        k100 += np.multiply(yn, yn, out=w.fe[:n])
+        np.sqrt(k100, out=k100)
+        # Only whole parts of the element coordinate f = bearing / increment + 36 are used; np.arctan2
+        # (scalar libm without AVX-512) was most of the table's cost, so a fast bearing decides every
+        # pixel far from a boundary and np.arctan2 the rest: the same tables bit for bit.
+        if self.fast_bearing:
+            e = self._elements_phase(w, n, xn, yn, k100)
+        else:
+            e = self._elements_polynomial(w, n, xn, yn)
+        cv2.addWeighted(e, float(self.nbins), e, 0.0, float(self.nbins - self.lo_cm), dst=base)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             u_hi = _outer(self.u_hi[0][r0:r1], self.u_hi[1], w.fa[:n])
             u_lo = _outer(self.u_lo[0][r0:r1], self.u_lo[1], w.fb[:n])

@@ -600,3 +600,36 @@ def test_a_forked_child_still_gets_its_distances():
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
     assert done.stdout.strip() == "0", done.stdout + done.stderr
+
+
+def _tables(intr, mount, roll, pitch, kind, fast_bearing):
+    cfg = ObstacleConfig()
+    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
+    layout = geometry.make_layout(kind, [(intr, mount)])
+    b = geometry._TableBuilder(intr, mount, roll, pitch, layout, cfg, nbins)
+    b.fast_bearing = fast_bearing
+    t = geometry._Tables(*(np.empty((intr.height, intr.width), np.float32) for _ in range(3)), nbins)
+    sc = geometry._Scratch((min(90, intr.height), intr.width))
+    for r0 in range(0, intr.height, 90):
+        b.block(sc, r0, min(r0 + 90, intr.height), t)
+    return t
+
+
+@pytest.mark.parametrize("kind", ["fov", "px4"])
+def test_phase_and_polynomial_bearings_build_the_same_tables(kind):
+    """cv2.phase decides the element of every pixel far from a boundary, np.arctan2 the rest: the
+    tables are the same bits as from the polynomial path (itself checked against np.arctan2 above),
+    including a camera looking straight down, whose nadir ray has no bearing at all."""
+    assert geometry._phase_is_accurate()           # this OpenCV: otherwise the polynomial is used
+    rng = np.random.default_rng(4)
+    cases = [(Intrinsics(300.0, 300.0, 320.0, 180.0, 640, 360), Mount(pitch_deg=-90.0), 0.0, 0.0)]
+    for _ in range(6):
+        cases.append((Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360),
+                      Mount(yaw_deg=float(rng.uniform(-90, 90)), pitch_deg=float(rng.uniform(-40, 20))),
+                      float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.5, 0.5))))
+    for intr, mount, roll, pitch in cases:
+        fast = _tables(intr, mount, roll, pitch, kind, True)
+        slow = _tables(intr, mount, roll, pitch, kind, False)
+        for key in ("base", "k100", "r_band"):
+            assert np.array_equal(getattr(fast, key), getattr(slow, key), equal_nan=True), (key, mount)
+
