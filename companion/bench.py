@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import socket
 import subprocess
@@ -186,7 +187,7 @@ class _GapMeter:
 def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enhancer: str,
                weights_dir: str, fps: float = 100.0, progress=None) -> dict:
     """Run the real daemon for ``warmup_s + duration_s`` and measure the last ``duration_s``."""
-    from sitl.fake_autopilot import FakeAutopilot
+    from sitl.fake_autopilot import FakeAutopilot, sine_pitch
     from .config import load_config
     from .daemon import Daemon, make_pipeline
     from .link import MavlinkLink
@@ -255,7 +256,11 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     # The fake keeps a bounded record of decoded messages (~1 KiB each) in this process: kept small so that
     # it is full within the warm-up and does not read as daemon memory growth. Read every 0.5 s, it covers
     # ~4 s at the ~130 messages/s it receives here.
-    with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", record_max=500) as fake:
+    # A hovering vehicle's attitude is never still: the fake reports a +-0.5 degree pitch wobble, so the
+    # attitude at each capture (interpolated) is new every frame and the geometry rebuilds its per-pixel
+    # tables every frame, as in flight. (Level and constant, they were built once.)
+    with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", record_max=500,
+                       attitude=sine_pitch(math.radians(0.5), 4.0)) as fake:
         runner = threading.Thread(target=daemon.run, args=(total_s,), name="bench-daemon", daemon=True)
         t0 = clock()
         runner.start()
@@ -287,8 +292,12 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     n = count[0]
     mask = t_done[:n] >= measure_from
     lat = latency[:count[1]][latency_at[:count[1]] >= measure_from]
-    window_s = max(1e-9, t_end - marks.get("t", t0))
-    frames = daemon.stats.frames - marks.get("frames", 0)
+    # The rate at which frames went through the pipeline, from their own times: the polling loop's
+    # clock runs up to 0.5 s past the daemon's end (and past its shutdown), which read as 95 frames/s
+    # while every one of 100 frames/s was processed and sent.
+    done = t_done[:n][mask]
+    window_s = float(done[-1] - done[0]) if done.size >= 2 else max(1e-9, t_end - marks.get("t", t0))
+    frames = done.size - 1 if done.size >= 2 else daemon.stats.frames - marks.get("frames", 0)
     t_rss = np.array([t for t, _ in rss])
     v_rss = np.array([v for _, v in rss])
     after = t_rss >= warmup_s
@@ -422,17 +431,24 @@ def bench_geometry(width: int, height: int, repeats: int = 200) -> dict:
     for d in depths:
         geometry.obstacle_distances_cm(d, intr, mount, roll, pitch, layout, cfg)
         geometry.band_loop_distances_cm(d, intr, pitch, cfg)
-    tg, tb = [], []
+    # Cached: the same attitude every frame (the per-pixel tables are reused). New attitude: roll
+    # changes by 0.001 degrees each frame, as it does in flight, so the tables (bearing, range per
+    # metre, band limit per pixel) are rebuilt every frame.
+    tg, tn, tb = [], [], []
     for i in range(repeats):
         d = depths[i % len(depths)]
         t0 = time.perf_counter()
         geometry.obstacle_distances_cm(d, intr, mount, roll, pitch, layout, cfg)
         t1 = time.perf_counter()
-        geometry.band_loop_distances_cm(d, intr, pitch, cfg)
+        geometry.obstacle_distances_cm(d, intr, mount, roll + 1.7e-5 * (i + 1), pitch, layout, cfg)
         t2 = time.perf_counter()
+        geometry.band_loop_distances_cm(d, intr, pitch, cfg)
+        t3 = time.perf_counter()
         tg.append((t1 - t0) * 1e3)
-        tb.append((t2 - t1) * 1e3)
-    return {"pixels": width * height, "geometry": stats_ms(tg), "band_loop": stats_ms(tb)}
+        tn.append((t2 - t1) * 1e3)
+        tb.append((t3 - t2) * 1e3)
+    return {"pixels": width * height, "geometry": stats_ms(tg), "geometry_new_attitude": stats_ms(tn),
+            "band_loop": stats_ms(tb)}
 
 
 # --- part 4: the uvc source's stereo matcher -----------------------------------------------------
@@ -601,6 +617,7 @@ def flat_summary(res: dict) -> dict:
         "latency_p99_ms": (full.get("latency") or {}).get("p99_ms"),
         "model_speedup": model.get("speedup"), "model_max_error_cm": model.get("max_error_cm"),
         "geometry_p50_ms": (geo.get("geometry") or {}).get("p50_ms"),
+        "geometry_new_attitude_p50_ms": (geo.get("geometry_new_attitude") or {}).get("p50_ms"),
         "band_loop_p50_ms": (geo.get("band_loop") or {}).get("p50_ms"),
         "uvc_match_fps": default_uvc.get("fps"),
         "rss_growth_mb": full.get("rss_growth_mb"),
@@ -654,7 +671,9 @@ def table(res: dict) -> str:
     g = res.get("geometry")
     if g:
         lines += [f"geometry over {g['pixels']} pixels: {_f(g['geometry']['p50_ms'])} ms median "
-                  f"(p99 {_f(g['geometry']['p99_ms'])}); band loop {_f(g['band_loop']['p50_ms'])} ms "
+                  f"(p99 {_f(g['geometry']['p99_ms'])}) with the attitude unchanged; "
+                  f"{_f(g['geometry_new_attitude']['p50_ms'])} ms (p99 {_f(g['geometry_new_attitude']['p99_ms'])}) "
+                  f"with a new attitude every frame, as in flight; band loop {_f(g['band_loop']['p50_ms'])} ms "
                   f"(p99 {_f(g['band_loop']['p99_ms'])})", ""]
     u = res.get("uvc")
     if u:

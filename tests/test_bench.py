@@ -97,6 +97,7 @@ def test_geometry_part_times_both_methods():
     g = bench.bench_geometry(160, 90, repeats=5)
     assert g["pixels"] == 160 * 90
     assert g["geometry"]["n"] == 5 and g["band_loop"]["n"] == 5
+    assert g["geometry_new_attitude"]["n"] == 5
 
 
 def test_middlebury_train_only_and_scaled_to_640x360():
