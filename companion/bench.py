@@ -4,14 +4,16 @@ Parts (docs/performance.md has the method and the latest figures):
 
 full      the real daemon (``daemon.make_pipeline`` + ``Daemon`` + ``MavlinkLink``) over UDP on
           127.0.0.1 to the scripted fake autopilot, fed by a source that delivers pre-rendered
-          simple-world frames at ``--fps`` (default 100): frames/s, frame-to-message latency (frame
+          simple-world frames at ``--fps`` (default 100), the fake reporting a slowly wobbling attitude
+          as a hovering vehicle does: frames/s, frame-to-message latency (frame
           delivery -> OBSTACLE_DISTANCE written to the socket), per-stage times, RSS over the run, and the
           HEARTBEAT / DISTANCE_SENSOR rates and largest gaps as the fake autopilot receives them.
 model     the study's depth model (``paper-depth``) at the bench resolution: plain eager fp32 and the
           backend ``companion.enhance.fast`` picks, side by side in this process (alternating calls),
           speed-up and the largest depth difference in cm.
-geometry  ``geometry.obstacle_distances_cm`` over every pixel and, in the same run, the common companion
-          script's band loop (``geometry.band_loop_distances_cm``).
+geometry  ``geometry.obstacle_distances_cm`` over every pixel with the attitude unchanged (per-pixel tables
+          reused) and with a new attitude every frame (tables rebuilt, as in flight), and, in the same
+          run, the common companion script's band loop (``geometry.band_loop_distances_cm``).
 uvc       the uvc source's own stereo matcher (``companion.stereo``, configured as ``UvcSource`` does)
           at 640x360 on the Middlebury TRAIN scenes: frames/s, coverage and error against ground truth.
 """
