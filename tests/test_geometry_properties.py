@@ -19,8 +19,9 @@ INTR = Intrinsics(6.0, 6.0, 5.5, 3.5, W, H)
 # A principal point on a pixel centre makes rays exactly level or exactly ahead (signed zeros).
 intrinsics = st.sampled_from([INTR, Intrinsics(6.0, 6.0, 6.0, 4.0, W, H), Intrinsics(4.0, 7.0, 0.0, 7.5, W, H)])
 
-special = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0, -1.0, 1e-30, 0.05, 0.3, 19.99, 20.0,
-                           20.01, 20.02, 1e30])
+# As float32 values: hypothesis (6.175) refuses an array element that float32 cannot hold exactly.
+special = st.sampled_from([float(np.float32(v)) for v in (np.nan, np.inf, -np.inf, 0.0, -0.0, -1.0, 1e-30, 0.05,
+                                                          0.3, 19.99, 20.0, 20.01, 20.02, 1e30)])
 depth_values = st.one_of(special, st.floats(-50.0, 60.0, width=32),
                          st.floats(allow_nan=True, allow_infinity=True, width=32))
 depths = hnp.arrays(np.float32, (H, W), elements=depth_values)
