@@ -696,19 +696,21 @@ class ScaleFusion:
         # IRLS, Tukey biweight on residuals normalised by the Z^2 noise model and a robust sigma.
         s_n = 0.03
         wts = np.ones_like(zm)
+        sig2 = sig ** 2                                     # loop invariants, computed once
+        a = np.stack([zp, np.ones_like(zp)], axis=1) if fit_offset else None
         for _ in range(8):
             prev = (scale, offset)
             r = (zm - (scale * zp + offset)) / sig
-            mad = _median(np.abs(r[wts > 0])) if np.any(wts > 0) else 0.0
+            used = wts > 0
+            mad = _median(np.abs(r[used])) if used.any() else 0.0
             s_n = max(1.4826 * mad, 0.004)
             # Symmetric on purpose: a tighter cut below (obstacles are closer than the ground) biased
             # the scale by truncating the noise more than it removed obstacles.
             u = r / (4.685 * s_n)
-            wts = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0) / sig ** 2
+            wts = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0) / sig2
             if np.count_nonzero(wts) < MIN_GROUND_PX:
                 return None
             if fit_offset:
-                a = np.stack([zp, np.ones_like(zp)], axis=1)
                 aw = a * wts[:, None]
                 sol = np.linalg.lstsq(aw.T @ a, aw.T @ zm, rcond=None)[0]
                 scale, offset = float(sol[0]), float(np.clip(sol[1], -MAX_OFFSET_M, MAX_OFFSET_M))
