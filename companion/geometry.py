@@ -369,8 +369,10 @@ class _TableBuilder:
         a = (np.arange(intr.width, dtype=np.float64) - intr.cx) / intr.fx
         b = (np.arange(intr.height, dtype=np.float64) - intr.cy) / intr.fy
         f32 = np.float32
-        self.x = ((100.0 * m[0, 2] * b).astype(f32), (100.0 * (m[0, 0] + m[0, 1] * a)).astype(f32))
-        self.y = ((100.0 * m[1, 2] * b).astype(f32), (100.0 * (m[1, 0] + m[1, 1] * a)).astype(f32))
+        # Stored negated (exact): cv2.phase of the negated direction is bearing + pi in [0, 2 pi),
+        # continuous across the layout, so f = phase * scale + (36 - pi * scale) needs no wrap.
+        self.xn = ((-100.0 * m[0, 2] * b).astype(f32), (-100.0 * (m[0, 0] + m[0, 1] * a)).astype(f32))
+        self.yn = ((-100.0 * m[1, 2] * b).astype(f32), (-100.0 * (m[1, 0] + m[1, 1] * a)).astype(f32))
         # The band as a range limit along each ray: height h = Z * up and range r = Z * k,
         # so low <= h <= high  <=>  r <= k / s with s = max(up / high, up / low) >= 0
         # (the band holds 0); up / high and up / low are outer sums themselves.
@@ -381,10 +383,6 @@ class _TableBuilder:
         self.scale = math.degrees(1.0) / layout.increment_deg
         self.px4 = layout.kind == "px4"
         self.nbins, self.lo_cm = nbins, cfg.min_distance_cm
-        # cv2.phase of the negated direction is bearing + pi in [0, 2 pi): continuous across the
-        # layout, and f = phase * scale + (36 - pi * scale) without a wrap. Negation is exact.
-        self.xn = (-self.x[0], -self.x[1])
-        self.yn = (-self.y[0], -self.y[1])
         self.phase_off = _F(COUNT / 2.0 - math.pi * self.scale)
         self.margin = _F(_PHASE_MARGIN_RAD * self.scale)    # element units
         self.fast_bearing = _phase_is_accurate()
@@ -395,13 +393,16 @@ class _TableBuilder:
         out += _F(COUNT / 2.0)
         return out
 
-    def _exact_elements(self, y100: np.ndarray, x100: np.ndarray) -> np.ndarray:
-        """floor(clip(f)) from numpy's arctan2: the definition both fast bearings reproduce bit for bit."""
-        f = np.multiply(np.arctan2(y100, x100), _F(self.scale))
-        f += _F(COUNT / 2.0)
+    def _elements(self, f: np.ndarray) -> np.ndarray:
+        """The element coordinate f made an element index, in place: rows -1 and 72 are outside."""
         if self.px4:  # full circle: a bearing exactly 180 degrees from mid is element 0
             np.subtract(f, _F(COUNT), out=f, where=f >= COUNT)
         return np.floor(np.clip(f, -0.5, COUNT + 0.5, out=f), out=f)
+
+    def _exact_elements(self, y100: np.ndarray, x100: np.ndarray) -> np.ndarray:
+        """The elements from numpy's arctan2: the definition both fast bearings reproduce bit for bit."""
+        a = np.arctan2(y100, x100)
+        return self._elements(self._coordinate(a, a))
 
     def _elements_phase(self, w: _Scratch, n: int, xn: np.ndarray, yn: np.ndarray, k100: np.ndarray) -> np.ndarray:
         """Element index per pixel (floored, -1 and 72 outside) from cv2.phase of the negated direction:
@@ -434,12 +435,7 @@ class _TableBuilder:
         near = np.flatnonzero(np.abs(w.fe[:n], out=w.fe[:n]) < _NEAR_BOUNDARY)
         if near.size:
             a.ravel()[near] = np.arctan2(y100.ravel()[near], x100.ravel()[near])
-        f = self._coordinate(a, w.fd[:n])
-        if self.px4:
-            over = cv2.compare(f, float(COUNT), cv2.CMP_GE, dst=w.u8[:n])
-            cv2.subtract(f, float(COUNT), dst=f, mask=over)
-        np.clip(f, -0.5, COUNT + 0.5, out=f)
-        return np.floor(f, out=f)                        # rows -1 and 72: outside, left and right
+        return self._elements(self._coordinate(a, w.fd[:n]))
 
     def block(self, w: _Scratch, r0: int, r1: int, t: _Tables) -> None:
         n = r1 - r0

@@ -569,8 +569,8 @@ def test_tables_give_np_arctan2s_elements_and_are_the_same_every_build(kind):
     for _ in range(3):
         again = build()[1]
         assert all(np.array_equal(getattr(again, k), getattr(first, k)) for k in ("base", "k100", "r_band"))
-    x100 = np.add(b.x[0][:, None], b.x[1][None, :])
-    y100 = np.add(b.y[0][:, None], b.y[1][None, :])
+    x100 = -np.add(b.xn[0][:, None], b.xn[1][None, :])           # the builder keeps them negated
+    y100 = -np.add(b.yn[0][:, None], b.yn[1][None, :])
     f = np.multiply(np.arctan2(y100, x100), np.float32(b.scale)) + np.float32(36.0)
     if kind == "px4":
         f = np.where(f >= 72, f - np.float32(72.0), f)
