@@ -48,7 +48,6 @@ from __future__ import annotations
 import math
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -58,6 +57,7 @@ import numpy as np
 from .config import ObstacleConfig
 from .errors import ConfigError, SourceError
 from .frame import Intrinsics, Mount, body_from_mount, level_from_body, rot_z
+from .workers import helper
 
 __all__ = [
     "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
@@ -242,24 +242,6 @@ class _Workspace:
 # images stay on one.
 _PARTS = 2 if (os.cpu_count() or 1) >= 2 else 1
 _PARALLEL_MIN_PX = 65536
-_POOL: ThreadPoolExecutor | None = None
-
-
-def _pool() -> ThreadPoolExecutor:
-    global _POOL
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=_PARTS - 1, thread_name_prefix="geometry")
-    return _POOL
-
-
-def _forget_pool_in_child() -> None:
-    """A forked child inherits the executor but not its thread: work submitted there would never run."""
-    global _POOL
-    _POOL = None
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool_in_child)
 
 
 _LOCK = threading.Lock()
@@ -561,7 +543,7 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
         h = z.shape[0]
         if _PARTS > 1 and z.size >= _PARALLEL_MIN_PX:
             mid = h // 2
-            other = _pool().submit(_rows_histogram, w, w.parts[1], t, builder, z, excl, mid, h, lo_cm, hi_cm)
+            other = helper("geometry").submit(_rows_histogram, w, w.parts[1], t, builder, z, excl, mid, h, lo_cm, hi_cm)
             try:
                 counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, mid, lo_cm, hi_cm)
             finally:

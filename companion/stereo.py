@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from .errors import SourceError
+from .workers import helper
 
 
 @dataclass(frozen=True)
@@ -72,12 +73,17 @@ class StereoMatcher:
         self.p = (params or MatcherParams()).check()
         self._grid_xy: tuple[np.ndarray, np.ndarray] | None = None   # pixel coordinates for the warp
         p = self.p
+        self._speckle_filter = False
         if p.matcher == "sgbm":
             area = p.block_size * p.block_size
+            # SGBM's last step, its speckle filter, is single-threaded (~2-3 ms at 640x360 here): it is
+            # run here instead (the same cv2.filterSpeckles call with the same arguments, so the same
+            # disparities), beside the image statistics, which need only the images.
+            self._speckle_filter = p.speckle_window_size > 0
             self._m = cv2.StereoSGBM_create(
                 minDisparity=0, numDisparities=p.num_disparities, blockSize=p.block_size,
                 P1=8 * area, P2=32 * area, disp12MaxDiff=p.disp12_max_diff, preFilterCap=63,
-                uniquenessRatio=p.uniqueness_ratio, speckleWindowSize=p.speckle_window_size,
+                uniquenessRatio=p.uniqueness_ratio, speckleWindowSize=0,
                 speckleRange=p.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
         else:
             self._m = cv2.StereoBM_create(numDisparities=p.num_disparities, blockSize=p.block_size)
@@ -93,15 +99,27 @@ class StereoMatcher:
             raise SourceError(f"stereo pair must be two uint8 HxW images of one size, got "
                               f"{left_u8.dtype} {left_u8.shape} and {right_u8.dtype} {right_u8.shape}")
         raw = self._m.compute(left_u8, right_u8)          # int16, disparity x 16; < 0 = no match
+        p = self.p
+        speckles = None
+        if self._speckle_filter:   # as SGBM does it: rejected speckles become (minDisparity - 1) x 16
+            speckles = helper("stereo").submit(cv2.filterSpeckles, raw, -16, p.speckle_window_size,
+                                               16 * p.speckle_range)
+        try:
+            # The texture test and the refinement's normalisation share the left image's local statistics.
+            stats = local_mean_var(left_u8, p.texture_window) if p.texture_excess > 0 else None
+            # in the dark SGBM "matches" sensor noise on flat surfaces
+            keep = textured(left_u8, p.texture_window, p.texture_excess, stats) if stats is not None else None
+            images = (refine_images(left_u8, right_u8, stats if p.texture_window == REFINE_NORM_PX else None)
+                      if p.subpixel == "lk" else None)
+        finally:
+            if speckles is not None:
+                raw = speckles.result()[0]                 # waited for even if this thread raised
         disp = np.multiply(raw, np.float32(1.0 / 16.0), dtype=np.float32)
         _put(disp, np.nan, raw < 0)
-        # The texture test and the refinement's normalisation share the left image's local statistics.
-        stats = local_mean_var(left_u8, self.p.texture_window) if self.p.texture_excess > 0 else None
-        if stats is not None:              # in the dark SGBM "matches" sensor noise on flat surfaces
-            _put(disp, np.nan, ~textured(left_u8, self.p.texture_window, self.p.texture_excess, stats))
-        if self.p.subpixel == "lk":
-            disp = refine_subpixel(disp, left_u8, right_u8, grid=self._grid(disp.shape),
-                                   left_mean_var=stats if self.p.texture_window == REFINE_NORM_PX else None)
+        if keep is not None:
+            _put(disp, np.nan, ~keep)
+        if images is not None:
+            disp = refine_subpixel(disp, left_u8, right_u8, grid=self._grid(disp.shape), images=images)
         return disp
 
     def _grid(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -189,9 +207,20 @@ def _normalised(img_u8: np.ndarray, size: int, mean_var=None) -> np.ndarray:
     return cv2.divide(cv2.subtract(img_u8, mean, dtype=cv2.CV_32F), cv2.sqrt(cv2.max(var, 1.0)))
 
 
+def refine_images(left_u8: np.ndarray, right_u8: np.ndarray,
+                  left_mean_var=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the refinement needs from the images alone: the brightness-normalised left and right
+    images and the right one's horizontal gradient (float32 HxW each). ``left_mean_var``:
+    local_mean_var(left_u8, REFINE_NORM_PX) when the caller has it."""
+    right = _normalised(right_u8, REFINE_NORM_PX)
+    return (_normalised(left_u8, REFINE_NORM_PX, left_mean_var), right,
+            cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125))
+
+
 def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarray,
                     window_px: int = REFINE_WINDOW_PX, max_step_px: float = REFINE_MAX_STEP_PX,
-                    grid: tuple[np.ndarray, np.ndarray] | None = None, left_mean_var=None) -> np.ndarray:
+                    grid: tuple[np.ndarray, np.ndarray] | None = None,
+                    images: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Sub-pixel disparity from the images: one Gauss-Newton step of windowed 1-D Lucas-Kanade.
 
     On brightness-normalised images ``L``, ``R`` with ``L(x) = R(x - d)``, the right image warped by the
@@ -199,19 +228,18 @@ def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarr
     ``sum (L - R(x - d - s))^2`` over a window is ``s = -sum(G (L - Rw)) / sum(G^2)``. Only matched
     pixels enter the sums (holes do not pull their neighbours), the step is bounded by ``max_step_px``,
     windows without gradient keep the matcher's value and holes stay NaN. float32 HxW in and out.
-    ``grid``: the pixel coordinates (xs, ys) for the warp; ``left_mean_var``: local_mean_var(left_u8,
-    REFINE_NORM_PX) when the caller has it.
+    ``grid``: the pixel coordinates (xs, ys) for the warp; ``images``: refine_images(left_u8, right_u8)
+    when the caller has them.
     """
     ok = np.isfinite(disp_px)
     if not ok.any():
         return disp_px
     xs, ys = grid if grid is not None else np.meshgrid(np.arange(disp_px.shape[1], dtype=np.float32),
                                                        np.arange(disp_px.shape[0], dtype=np.float32))
-    d = cv2.patchNaNs(disp_px.copy(), 0.0)
-    left = _normalised(left_u8, REFINE_NORM_PX, left_mean_var)
-    right = _normalised(right_u8, REFINE_NORM_PX)
-    grad = cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    map_x = cv2.subtract(xs, d)
+    left, right, grad = images if images is not None else refine_images(left_u8, right_u8)
+    # Holes are warped from an inner column (OpenCV's border handling at column 0 is slow): their
+    # values are never used, their gradient is zeroed below.
+    map_x = cv2.patchNaNs(cv2.subtract(xs, disp_px), 8.0)
     warped = cv2.remap(right, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
     g = cv2.remap(grad, map_x, ys, REFINE_INTERP, borderMode=cv2.BORDER_REPLICATE)
     _put(g, 0.0, ~ok)                         # only matched pixels enter the sums
@@ -225,9 +253,10 @@ def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarr
     # A match stays a match on the same side of zero: zero disparity (at infinity) is left alone and a
     # positive one never becomes <= 0 (which would read as "too close" or "infinitely far").
     pos = disp_px > 0
-    np.maximum(out, np.float32(1.0 / 16.0), out=out)   # NaN stays NaN; the others are restored next
-    _put(out, disp_px, ~pos & ok)
+    cv2.max(out, 1.0 / 16.0, dst=out)         # (OpenCV may turn NaN into 1/16: holes are restored next)
+    _put(out, disp_px, ~pos)                  # holes, zero and negative disparities as they came
     return out
 
 
-__all__ = ["MatcherParams", "StereoMatcher", "refine_subpixel", "noise_sigma", "textured", "local_mean_var"]
+__all__ = ["MatcherParams", "StereoMatcher", "refine_subpixel", "refine_images", "noise_sigma", "textured",
+           "local_mean_var"]

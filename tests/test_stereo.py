@@ -137,3 +137,41 @@ def test_bad_matcher_settings_are_named():
         StereoMatcher(MatcherParams(subpixel="cubic"))
     with pytest.raises(SourceError, match="texture_window = 4"):
         StereoMatcher(MatcherParams(texture_window=4))
+
+
+def _reference_disparity(p: MatcherParams, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The matcher's chain written the plain way: SGBM with its own speckle filter, holes as NaN,
+    the texture test, then the refinement computing its images itself."""
+    from companion.stereo import local_mean_var
+    area = p.block_size * p.block_size
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0, numDisparities=p.num_disparities, blockSize=p.block_size, P1=8 * area, P2=32 * area,
+        disp12MaxDiff=p.disp12_max_diff, preFilterCap=63, uniquenessRatio=p.uniqueness_ratio,
+        speckleWindowSize=p.speckle_window_size, speckleRange=p.speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = sgbm.compute(left, right)
+    disp = raw.astype(np.float32) / np.float32(16.0)
+    disp[raw < 0] = np.nan
+    if p.texture_excess > 0:
+        disp[~textured(left, p.texture_window, p.texture_excess, local_mean_var(left, p.texture_window))] = np.nan
+    return refine_subpixel(disp, left, right) if p.subpixel == "lk" else disp
+
+
+@pytest.mark.parametrize("override", [{}, {"subpixel": "sgbm", "texture_excess": 0.0}, {"texture_window": 7},
+                                      {"speckle_window_size": 0}])
+def test_matcher_equals_the_plain_chain_on_real_pairs_in_the_dark(override):
+    """The matcher runs SGBM's speckle filter itself, beside the image statistics, and hands the
+    refinement its images: the disparities must be exactly those of the plain chain."""
+    from sitl.lowlight import degrade_pair
+    p = MatcherParams(**override)
+    m = StereoMatcher(p)
+    rng = np.random.default_rng(3)
+    scenes = list(middlebury_640x360(SHARED_DATA / "middlebury2014"))[:3]
+    assert len(scenes) == 3
+    for _scene, left, right, *_ in scenes:
+        for lux in (None, 3.0, 0.3):
+            L, R = (left, right) if lux is None else degrade_pair(left, right, lux, rng)
+            got, want = m.disparity(L, R), _reference_disparity(p, L, R)
+            assert got.dtype == np.float32
+            assert np.array_equal(np.isnan(got), np.isnan(want))
+            np.testing.assert_array_equal(got, want)
