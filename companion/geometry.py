@@ -49,6 +49,7 @@ import math
 import os
 import threading
 from collections import OrderedDict
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import cv2
@@ -62,7 +63,7 @@ from .workers import helper
 __all__ = [
     "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
     "merge_distances", "camera_span_deg", "band_loop_distances_cm", "band_loop_layout",
-    "clear_cache",
+    "clear_cache", "prepare_tables", "prepare_tables_async",
 ]
 
 UNKNOWN_CM = 65535           # UINT16_MAX: not observed
@@ -229,6 +230,7 @@ class _Workspace:
         self.keys = np.empty(shape, np.float32)
         self.keys64 = np.empty(shape, np.intp)
         self.spare: list[_Tables] = []                     # evicted tables, buffers to reuse
+        self.ahead: _Scratch | None = None                 # prepare_tables' block temporaries
 
     def new_tables(self, nbins: int) -> _Tables:
         if self.spare:
@@ -257,6 +259,38 @@ def clear_cache() -> None:
     with _LOCK:
         _CACHE.clear()
         _WORK.clear()
+
+
+def _table_key(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float, layout: SectorLayout,
+               cfg: ObstacleConfig) -> tuple:
+    return (intrinsics, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
+            cfg.min_distance_cm, cfg.max_distance_cm)
+
+
+def _workspace(shape: tuple[int, int]) -> _Workspace:
+    """The scratch arrays for this image size (caller holds _LOCK)."""
+    w = _WORK.get(shape)
+    if w is None:
+        w = _WORK[shape] = _Workspace(shape)
+        if len(_WORK) > _WORK_SIZE:          # e.g. evaluation over data sets of many sizes
+            _WORK.popitem(last=False)
+    else:
+        _WORK.move_to_end(shape)
+    return w
+
+
+def _keep(w: _Workspace, key: tuple, t: _Tables) -> None:
+    """Cache new tables, the oldest making way (caller holds _LOCK)."""
+    _CACHE[key] = t
+    if len(_CACHE) > _CACHE_SIZE:
+        _, old = _CACHE.popitem(last=False)
+        if old.k100.shape == w.shape:
+            w.spare.append(old)
+
+
+def _halves(h: int, w: int) -> list[tuple[int, int]]:
+    """The row ranges the threads take (see _PARTS)."""
+    return [(0, h // 2), (h // 2, h)] if _PARTS > 1 and h * w >= _PARALLEL_MIN_PX else [(0, h)]
 
 
 def _outer(row_coef: np.ndarray, col_coef: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -523,16 +557,9 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
     lo_cm, hi_cm = cfg.min_distance_cm, cfg.max_distance_cm
     nbins = hi_cm - lo_cm + 2
     excl = np.ascontiguousarray(exclude_mask).view(np.uint8) if exclude_mask is not None else None
-    key = (intrinsics, mount, float(roll_rad), float(pitch_rad), layout, cfg.band_low_m, cfg.band_high_m,
-           lo_cm, hi_cm)
+    key = _table_key(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
     with _LOCK:
-        w = _WORK.get(z.shape)
-        if w is None:
-            w = _WORK[z.shape] = _Workspace(z.shape)
-            if len(_WORK) > _WORK_SIZE:          # e.g. evaluation over data sets of many sizes
-                _WORK.popitem(last=False)
-        else:
-            _WORK.move_to_end(z.shape)
+        w = _workspace(z.shape)
         t = _CACHE.get(key)
         builder = None
         if t is None:
@@ -540,28 +567,78 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
             builder = _TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins)
         else:
             _CACHE.move_to_end(key)
-        h = z.shape[0]
-        if _PARTS > 1 and z.size >= _PARALLEL_MIN_PX:
-            mid = h // 2
-            other = helper("geometry").submit(_rows_histogram, w, w.parts[1], t, builder, z, excl, mid, h, lo_cm, hi_cm)
+        halves = _halves(*z.shape)
+        if len(halves) == 2:
+            (a0, a1), (b0, b1) = halves
+            other = helper("geometry").submit(_rows_histogram, w, w.parts[1], t, builder, z, excl, b0, b1,
+                                              lo_cm, hi_cm)
             try:
-                counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, mid, lo_cm, hi_cm)
+                counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, a0, a1, lo_cm, hi_cm)
             finally:
                 rest = other.result()      # waited for even if this half raised: the scratch is reused
             counts += rest
         else:
-            counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, h, lo_cm, hi_cm)
+            counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, z.shape[0], lo_cm, hi_cm)
         if builder is not None:
-            _CACHE[key] = t
-            if len(_CACHE) > _CACHE_SIZE:
-                _, old = _CACHE.popitem(last=False)
-                if old.k100.shape == w.shape:
-                    w.spare.append(old)
+            _keep(w, key, t)
     counts = counts.reshape(_ROWS, nbins)[1:COUNT + 1]
     n_points = counts.sum(axis=1)
     first = np.argmax(counts > 0, axis=1)
     out = np.where(n_points >= cfg.min_points, first + lo_cm, UNKNOWN_CM)
     return out.astype(np.uint16)
+
+
+_AHEAD_LOCK = threading.Lock()     # one build ahead at a time: they share the workspace's ``ahead`` scratch
+
+
+def prepare_tables(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
+                   layout: SectorLayout, cfg: ObstacleConfig) -> bool:
+    """Build and cache the per-pixel tables a later :func:`obstacle_distances_cm` call with the same
+    camera, attitude, layout and band will use; True if built, False if they were cached already.
+
+    In flight the attitude is new on most frames, and the build is half the geometry's cost: done
+    ahead, beside other work, it leaves the call only the per-frame histogram. The tables are the same
+    bit for bit as those the call builds itself (the same rows in the same blocks), so calling this or
+    not never changes a result. Safe to call from any thread.
+    """
+    key = _table_key(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
+    shape = (intrinsics.height, intrinsics.width)
+    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
+    with _AHEAD_LOCK:
+        with _LOCK:
+            if key in _CACHE:
+                return False
+            w = _workspace(shape)
+            t = w.new_tables(nbins)
+            if w.ahead is None:
+                w.ahead = _Scratch((min(_BLOCK_ROWS, shape[0]), shape[1]))
+        builder = _TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins)
+        for r0, r1 in _halves(*shape):
+            for b0 in range(r0, r1, _BLOCK_ROWS):
+                builder.block(w.ahead, b0, min(b0 + _BLOCK_ROWS, r1), t)
+    with _LOCK:
+        if key in _CACHE:                    # the call came first and built its own
+            w.spare.append(t)
+            return False
+        _keep(w, key, t)
+    return True
+
+
+def _prepare_quietly(*args) -> bool:
+    try:
+        return prepare_tables(*args)
+    except Exception:  # noqa: BLE001 - only ahead of time: obstacle_distances_cm reports bad inputs itself
+        return False
+
+
+def prepare_tables_async(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
+                         layout: SectorLayout, cfg: ObstacleConfig) -> "Future[bool] | None":
+    """:func:`prepare_tables` on the geometry's own table thread, so the build runs beside the caller's
+    other work (the pipeline's enhancer and fusion); wait on the future before the call. None on one
+    core, where there is nothing to run it beside. Never raises: a failed build is simply not cached."""
+    if _PARTS < 2:
+        return None
+    return helper("geometry-tables").submit(_prepare_quietly, intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
 
 
 def merge_distances(arrays: list[np.ndarray], cfg: ObstacleConfig) -> np.ndarray:

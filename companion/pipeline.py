@@ -148,6 +148,12 @@ class Pipeline:
             return FrameResult(frame.t_s, None, None, refused=reason)
         capture_t_s = frame.t_s
         timings: dict[str, float] = {}
+        roll = attitude.roll_rad if attitude is not None else 0.0
+        pitch = attitude.pitch_rad if attitude is not None else 0.0
+        # The geometry's per-pixel tables for this attitude (new on most frames in flight) are built on
+        # another thread while the enhancer and the fusion run; the results are the same either way.
+        tables = geometry.prepare_tables_async(frame.intrinsics, frame.mount, roll, pitch,
+                                               self.layout_for(frame), self.cfg.obstacle)
         t0 = time.perf_counter()
 
         if self.enhancer is not None:
@@ -165,9 +171,9 @@ class Pipeline:
         t2 = time.perf_counter()
         timings["fusion"] = (t2 - t1) * 1e3
 
-        roll = attitude.roll_rad if attitude is not None else 0.0
-        pitch = attitude.pitch_rad if attitude is not None else 0.0
         layout = self.layout_for(frame)
+        if tables is not None:
+            tables.result()
         distances = geometry.obstacle_distances_cm(frame.depth_m, frame.intrinsics, frame.mount,
                                                    roll, pitch, layout, self.cfg.obstacle,
                                                    exclude_mask=exclude)

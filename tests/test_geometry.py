@@ -633,3 +633,64 @@ def test_phase_and_polynomial_bearings_build_the_same_tables(kind):
         for key in ("base", "k100", "r_band"):
             assert np.array_equal(getattr(fast, key), getattr(slow, key), equal_nan=True), (key, mount)
 
+
+
+def _cached_tables(key):
+    with geometry._LOCK:
+        t = geometry._CACHE[key]
+        return tuple(getattr(t, k).copy() for k in ("base", "k100", "r_band"))
+
+
+@pytest.mark.parametrize("size", [(640, 360), (672, 376), (320, 180), (64, 40)])
+def test_tables_built_ahead_are_those_the_call_builds_and_change_nothing(size):
+    """prepare_tables (the pipeline runs it beside the fusion) caches the same tables bit for bit as
+    obstacle_distances_cm builds for itself, for image heights that do and do not split into whole
+    blocks, and the distances are the same whether the tables were built ahead or not."""
+    w, h = size
+    intr = Intrinsics(0.45 * w, 0.45 * w, (w - 1) / 2.0, (h - 1) / 2.0, w, h)
+    rng = np.random.default_rng(w + h)
+    cfg = ObstacleConfig()
+    depth = rng.uniform(0.2, 25.0, (h, w)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = np.nan
+    for kind in ("fov", "px4"):
+        for _ in range(3):
+            mount = Mount(yaw_deg=float(rng.uniform(-30, 30)), pitch_deg=float(rng.uniform(-40, 10)))
+            roll, pitch = (float(v) for v in rng.uniform(-0.4, 0.4, 2))
+            layout = geometry.make_layout(kind, [(intr, mount)])
+            key = geometry._table_key(intr, mount, roll, pitch, layout, cfg)
+            geometry.clear_cache()
+            inline = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg)
+            built_inline = _cached_tables(key)
+            geometry.clear_cache()
+            assert geometry.prepare_tables(intr, mount, roll, pitch, layout, cfg) is True
+            assert geometry.prepare_tables(intr, mount, roll, pitch, layout, cfg) is False   # cached now
+            built_ahead = _cached_tables(key)
+            for a, b in zip(built_inline, built_ahead):
+                assert np.array_equal(a, b, equal_nan=True), (size, kind)
+            ahead = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg)
+            assert np.array_equal(inline, ahead), (size, kind)
+
+
+def test_tables_built_ahead_on_another_thread_while_frames_are_processed():
+    """The pipeline's pattern under load: a build for the next attitude runs on the table thread while
+    this thread processes frames at other attitudes; every result equals a fresh single-call result."""
+    intr = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
+    mount, cfg = Mount(pitch_deg=-10.0, x_m=0.1), ObstacleConfig()
+    layout = geometry.make_layout("fov", [(intr, mount)])
+    rng = np.random.default_rng(8)
+    depth = rng.uniform(0.3, 20.0, (360, 640)).astype(np.float32)
+    attitudes = [tuple(float(v) for v in rng.uniform(-0.2, 0.2, 2)) for _ in range(12)]
+    expected = []
+    for roll, pitch in attitudes:
+        geometry.clear_cache()
+        expected.append(geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg))
+    geometry.clear_cache()
+    for i, (roll, pitch) in enumerate(attitudes):
+        pending = geometry.prepare_tables_async(intr, mount, roll, pitch, layout, cfg)
+        other = attitudes[(i + 5) % len(attitudes)]          # meanwhile, a frame at another attitude
+        assert np.array_equal(geometry.obstacle_distances_cm(depth, intr, mount, *other, layout, cfg),
+                              expected[(i + 5) % len(attitudes)])
+        if pending is not None:
+            pending.result()
+        assert np.array_equal(geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg),
+                              expected[i])
