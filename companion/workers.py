@@ -1,10 +1,10 @@
 """One helper thread per stage that splits its per-frame work in two.
 
-OpenCV and np.bincount release the GIL, so a stage can hand one half of its work to a helper thread
-and do the other half itself: the geometry splits its rows, the stereo matcher runs SGBM's
-single-threaded speckle filter beside the image statistics. Each stage has its own helper, so one
-stage never waits behind another's work (the uvc matcher runs in the camera thread while the
-geometry runs in the pipeline thread).
+OpenCV and np.bincount release the GIL, so a stage can hand part of its work to a helper thread and
+do the rest itself: the geometry splits its rows ("geometry") and builds a frame's tables while the
+fusion runs ("geometry-tables"); the stereo matcher runs SGBM's single-threaded speckle filter beside
+the image statistics ("stereo"). Each has its own helper, so none waits behind another's work (the
+uvc matcher runs in the camera thread while the geometry runs in the pipeline thread).
 """
 
 from __future__ import annotations
