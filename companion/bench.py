@@ -561,11 +561,11 @@ FUSION_LUX = (300.0, 3.0, 0.3)
 FIT_HZ_SHOWN = 40.0
 
 
-def _restamped(inputs, fps: float):
-    """The same frames, laser samples and attitudes, timed as a camera running at ``fps``."""
+def _restamped(inputs, fps: float, t0_s: float = 0.0):
+    """The same frames, laser samples and attitudes, timed as a camera running at ``fps`` from ``t0_s``."""
     import dataclasses
     for i, (frame, sample, attitude, now_s, truth) in enumerate(inputs):
-        t = i / fps
+        t = t0_s + i / fps
         yield (dataclasses.replace(frame, t_s=t), dataclasses.replace(sample, t_s=t),
                dataclasses.replace(attitude, t_s=t), t + (now_s - frame.t_s), truth)
 
@@ -577,10 +577,15 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
     every frame: what the fusion costs in flight. The full-path part's frames (a wall close ahead) are
     rarely fitted. Then the same frames timed as a ``fps`` camera with ``fusion.fit_hz = fit_hz``
     (the ground fitted on about one frame in three at 100 frames/s): mean, median and p99 per frame.
+    And the whole ``Pipeline.on_frame`` on them (the default enhancer ``none``, the fusion fitting every
+    frame, the geometry with its tables built beside it, the message encoded): the per-frame path in
+    flight with the ground in view, which the full part's scene does not show.
     Rendering is not timed; each pass starts a fresh filter."""
     from sitl.measure import fusion_inputs
-    from .config import CameraConfig, FusionConfig, RangefinderConfig
+    from . import geometry
+    from .config import CameraConfig, FusionConfig, RangefinderConfig, load_config
     from .fusion import ScaleFusion
+    from .pipeline import Pipeline
     out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
            "passes": passes, "rated": {"fps": fps, "fit_hz": fit_hz}, "lux": {}}
 
@@ -594,11 +599,27 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
                 times.append((time.perf_counter() - t0) * 1e3)
                 fitted += res.raw_scale is not None
         return {**stats_ms(times), "mean_ms": float(np.mean(times)), "fitted_share": fitted / (frames * passes)}
+
+    def path(inputs):
+        cfg, times = load_config(None, {}), []
+        for _ in range(passes):
+            geometry.clear_cache()
+            pipe = Pipeline(cfg, None, ScaleFusion(FusionConfig(fit_hz=0.0), RangefinderConfig(), CameraConfig()))
+            for frame, sample, attitude, now_s, _truth in inputs:
+                t0 = time.perf_counter()
+                res = pipe.on_frame(frame, attitude, sample, now_s)
+                times.append((time.perf_counter() - t0) * 1e3)
+                if res.refused:
+                    raise RuntimeError(f"bench fusion: the pipeline refused a frame: {res.refused}")
+        st = stats_ms(times)
+        return {**st, "fps": 1000.0 / st["p50_ms"]}
     for lux in lux_levels:
         inputs = list(fusion_inputs(1.10, 0.0, lux, frames, 15.0, f"{width}x{height}", seed=0))
         every = timed(inputs, FusionConfig(fit_hz=0.0))
         rated = timed(list(_restamped(inputs, fps)), FusionConfig(fit_hz=fit_hz))
-        out["lux"][f"{lux:g}"] = {**every, "rated": rated,
+        # Capture times from 1 s: the pipeline refuses a frame stamped 0 (not a real clock).
+        whole = path(list(_restamped(inputs, 15.0, t0_s=1.0)))
+        out["lux"][f"{lux:g}"] = {**every, "rated": rated, "path": whole,
                                   "measured_share": float(np.mean([np.isfinite(f.depth_m).mean()
                                                                    for f, *_ in inputs]))}
     return out
@@ -626,6 +647,8 @@ def flat_summary(res: dict) -> dict:
         "fusion_ground_p50_ms": {lux: v["p50_ms"] for lux, v in (fus.get("lux") or {}).items()} or None,
         "fusion_fit_rate_mean_ms": {lux: v["rated"]["mean_ms"] for lux, v in (fus.get("lux") or {}).items()
                                     if v.get("rated")} or None,
+        "path_ground_fitted_p50_ms": {lux: v["path"]["p50_ms"] for lux, v in (fus.get("lux") or {}).items()
+                                      if v.get("path")} or None,
         "stages": {k: {"p50_ms": v["p50_ms"], "p99_ms": v["p99_ms"]} for k, v in (full.get("stages") or {}).items()},
     }
 
@@ -706,6 +729,10 @@ def table(res: dict) -> str:
                 lines.append(f"             at {_f(rated.get('fps'), '{:.0f}')} frames/s with fusion.fit_hz = "
                              f"{_f(rated.get('fit_hz'), '{:g}')}: {_f(r['mean_ms'])} ms mean, {_f(r['p50_ms'])} "
                              f"median (p99 {_f(r['p99_ms'])}), fitted on {100 * r['fitted_share']:.0f} % of frames")
+            if v.get("path"):
+                w = v["path"]
+                lines.append(f"             whole Pipeline.on_frame (fusion.fit_hz = 0): {_f(w['p50_ms'])} ms median "
+                             f"(p99 {_f(w['p99_ms'])}), {_f(w['fps'], '{:.0f}')} frames/s")
         lines.append("")
     lines.append("headline: " + ", ".join(f"{k} {_f(v) if isinstance(v, float) else v}" for k, v in s.items()
                                          if k not in ("stages", "cpu")))

@@ -141,10 +141,14 @@ def test_the_fusion_part_times_frames_whose_ground_is_fitted():
     # The same frames as a 100 frames/s camera with fusion.fit_hz = 40: frame 0 fitted, 1 and 2 not.
     assert res["rated"] == {"fps": 100.0, "fit_hz": 40.0}
     assert good["rated"]["fitted_share"] == pytest.approx(1 / 3) and good["rated"]["n"] == 3
+    # The whole pipeline on the same frames: every frame processed (a refused one raises).
+    assert good["path"]["n"] == 3 and dark["path"]["n"] == 3 and good["path"]["p50_ms"] > 0
+    assert good["path"]["fps"] == pytest.approx(1000.0 / good["path"]["p50_ms"])
     summary = bench.flat_summary({"env": {"cpu": "x"}, "resolution": "160x90", "fusion": res})
     assert set(summary["fusion_ground_p50_ms"]) == {"300", "0.3"}
     assert set(summary["fusion_fit_rate_mean_ms"]) == {"300", "0.3"}
+    assert set(summary["path_ground_fitted_p50_ms"]) == {"300", "0.3"}
     env = {"cpu": "x", "cores": 2, "torch_threads": 2, "bf16_hardware": False, "git_commit": "abc",
            "git_dirty": False, "load_1min_start": 0.1}
-    assert "at 100 frames/s with fusion.fit_hz = 40" in bench.table(
-        {"env": env, "resolution": "160x90", "fusion": res, "summary": summary})
+    text = bench.table({"env": env, "resolution": "160x90", "fusion": res, "summary": summary})
+    assert "at 100 frames/s with fusion.fit_hz = 40" in text and "whole Pipeline.on_frame" in text
