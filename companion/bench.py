@@ -584,8 +584,8 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
     from sitl.measure import fusion_inputs
     from . import geometry
     from .config import CameraConfig, FusionConfig, RangefinderConfig, load_config
+    from .daemon import make_pipeline
     from .fusion import ScaleFusion
-    from .pipeline import Pipeline
     out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
            "passes": passes, "rated": {"fps": fps, "fit_hz": fit_hz}, "lux": {}}
 
@@ -601,10 +601,11 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
         return {**stats_ms(times), "mean_ms": float(np.mean(times)), "fitted_share": fitted / (frames * passes)}
 
     def path(inputs):
-        cfg, times = load_config(None, {}), []
+        # Built as the daemon builds it; the laser is the simulated one whose samples the flight carries.
+        cfg, times = load_config(None, {"rangefinder.source": "sim", "fusion.fit_hz": 0.0}), []
         for _ in range(passes):
             geometry.clear_cache()
-            pipe = Pipeline(cfg, None, ScaleFusion(FusionConfig(fit_hz=0.0), RangefinderConfig(), CameraConfig()))
+            pipe = make_pipeline(cfg)
             for frame, sample, attitude, now_s, _truth in inputs:
                 t0 = time.perf_counter()
                 res = pipe.on_frame(frame, attitude, sample, now_s)

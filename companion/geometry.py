@@ -293,6 +293,18 @@ def _halves(h: int, w: int) -> list[tuple[int, int]]:
     return [(0, h // 2), (h // 2, h)] if _PARTS > 1 and h * w >= _PARALLEL_MIN_PX else [(0, h)]
 
 
+def _blocks(row0: int, row1: int):
+    """The (r0, r1) row blocks of rows row0..row1: tables built ahead and in the call are built on the
+    same blocks, which is what keeps them bit-identical."""
+    for r0 in range(row0, row1, _BLOCK_ROWS):
+        yield r0, min(r0 + _BLOCK_ROWS, row1)
+
+
+def _nbins(cfg: ObstacleConfig) -> int:
+    """Histogram bins per element: min..max cm, then max + 1 (free)."""
+    return cfg.max_distance_cm - cfg.min_distance_cm + 2
+
+
 def _outer(row_coef: np.ndarray, col_coef: np.ndarray, out: np.ndarray) -> np.ndarray:
     """``out[v, u] = row_coef[v] + col_coef[u]`` in float32."""
     return np.add(row_coef[:, None], col_coef[None, :], out=out)
@@ -501,8 +513,7 @@ def _check_inputs(depth_m: np.ndarray, intr: Intrinsics, exclude_mask) -> np.nda
 def _rows_histogram(w: _Workspace, sc: _Scratch, t: _Tables, builder: "_TableBuilder | None", z: np.ndarray,
                     excl: np.ndarray | None, row0: int, row1: int, lo_cm: int, hi_cm: int) -> np.ndarray:
     """The (element, cm) histogram of rows row0..row1 (building their tables first if ``builder``)."""
-    for r0 in range(row0, row1, _BLOCK_ROWS):
-        r1 = min(r0 + _BLOCK_ROWS, row1)
+    for r0, r1 in _blocks(row0, row1):
         n = r1 - r0
         if builder is not None:
             builder.block(sc, r0, r1, t)
@@ -555,7 +566,7 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
     """
     z = _check_inputs(depth_m, intrinsics, exclude_mask)
     lo_cm, hi_cm = cfg.min_distance_cm, cfg.max_distance_cm
-    nbins = hi_cm - lo_cm + 2
+    nbins = _nbins(cfg)
     excl = np.ascontiguousarray(exclude_mask).view(np.uint8) if exclude_mask is not None else None
     key = _table_key(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
     with _LOCK:
@@ -603,7 +614,7 @@ def prepare_tables(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_
     """
     key = _table_key(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
     shape = (intrinsics.height, intrinsics.width)
-    nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
+    nbins = _nbins(cfg)
     with _AHEAD_LOCK:
         with _LOCK:
             if key in _CACHE:
@@ -614,8 +625,8 @@ def prepare_tables(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_
                 w.ahead = _Scratch((min(_BLOCK_ROWS, shape[0]), shape[1]))
         builder = _TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins)
         for r0, r1 in _halves(*shape):
-            for b0 in range(r0, r1, _BLOCK_ROWS):
-                builder.block(w.ahead, b0, min(b0 + _BLOCK_ROWS, r1), t)
+            for b0, b1 in _blocks(r0, r1):
+                builder.block(w.ahead, b0, b1, t)
     with _LOCK:
         if key in _CACHE:                    # the call came first and built its own
             w.spare.append(t)
