@@ -39,8 +39,9 @@ an element — the property tests check exactly that.
 Speed: everything that depends only on (intrinsics, mount, roll, pitch,
 layout, band) is a per-pixel table (built once per attitude, a few kept);
 the per-frame work is a handful of cv2 operations into preallocated arrays
-and one ``np.bincount`` over (element, cm) keys, which gives the exact
-per-element minimum in whole centimetres and the point count in one pass.
+and one histogram over (element, cm) keys (``cv2.calcHist``, reading only the
+pixels taken), which gives the exact per-element minimum in whole
+centimetres and the point count in one pass.
 """
 
 from __future__ import annotations
@@ -209,10 +210,16 @@ class _Scratch:
         f32 = lambda: np.empty(blk, np.float32)            # noqa: E731
         self.fa, self.fb, self.fc, self.fd = f32(), f32(), f32(), f32()
         self.fe, self.ff = f32(), f32()
-        self.take, self.u8 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
+        self.u8 = np.empty(blk, np.uint8)
         self.m1, self.m2 = np.empty(blk, np.uint8), np.empty(blk, np.uint8)
         self.flag = np.empty(blk, np.bool_)
         self.r_floor = np.full(blk, np.finfo(np.float32).tiny, np.float32)   # range > 0
+        self.hist = np.empty((0, 1), np.float32)           # this thread's (element, cm) histogram
+
+    def histogram(self, nbins: int) -> np.ndarray:
+        if self.hist.shape[0] != nbins:
+            self.hist = np.empty((nbins, 1), np.float32)
+        return self.hist
 
 
 class _Workspace:
@@ -228,7 +235,7 @@ class _Workspace:
         blk = (min(_BLOCK_ROWS, shape[0]), shape[1])
         self.parts = [_Scratch(blk) for _ in range(_PARTS)]
         self.keys = np.empty(shape, np.float32)
-        self.keys64 = np.empty(shape, np.intp)
+        self.take = np.empty(shape, np.uint8)
         self.spare: list[_Tables] = []                     # evicted tables, buffers to reuse
         self.ahead: _Scratch | None = None                 # prepare_tables' block temporaries
 
@@ -527,7 +534,7 @@ def _rows_histogram(w: _Workspace, sc: _Scratch, t: _Tables, builder: "_TableBui
         # may turn NaN into max + 1 (SIMD min's operand order is the platform's), so NaN
         # pixels are dropped by their own mask, never by the clamp.
         cv2.min(r_cm, float(hi_cm + 1), dst=r_cm)
-        take = cv2.inRange(r_cm, sc.r_floor[:n], t.r_band[r0:r1], dst=sc.take[:n])  # 0 < r <= limit
+        take = cv2.inRange(r_cm, sc.r_floor[:n], t.r_band[r0:r1], dst=w.take[r0:r1])  # 0 < r <= limit
         cv2.bitwise_and(take, cv2.compare(zb, zb, cv2.CMP_EQ, dst=sc.u8[:n]), dst=take)  # not NaN
         too_close = cv2.compare(zb, -math.inf, cv2.CMP_EQ, dst=sc.u8[:n])  # -inf, at its bearing
         cv2.bitwise_or(take, too_close, dst=take)
@@ -537,11 +544,11 @@ def _rows_histogram(w: _Workspace, sc: _Scratch, t: _Tables, builder: "_TableBui
         # (and +inf) -> max + 1 = free. Keys are exact whole numbers in float32.
         cv2.max(r_cm, float(lo_cm), dst=r_cm)     # only taken pixels count: finite or -inf here
         np.floor(r_cm, out=r_cm)
-        keys = w.keys[r0:r1]
-        keys.fill(0.0)                                                # row 0: never counted
-        cv2.add(r_cm, t.base[r0:r1], dst=keys, mask=take)
-        np.copyto(w.keys64[r0:r1], keys, casting="unsafe")
-    return np.bincount(w.keys64[row0:row1].ravel(), minlength=_ROWS * t.nbins)
+        cv2.add(r_cm, t.base[r0:r1], dst=w.keys[r0:r1])
+    # The keys are whole numbers, so bins [k, k + 1) count each key exactly (in float32, exact below
+    # 2**24 pixels); calcHist reads only the taken pixels (np.bincount over intp keys took twice as long).
+    n = _ROWS * t.nbins
+    return cv2.calcHist([w.keys[row0:row1]], [0], w.take[row0:row1], [n], [0, n], hist=sc.histogram(n)).ravel()
 
 
 def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mount,
@@ -592,9 +599,9 @@ def obstacle_distances_cm(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mo
             counts = _rows_histogram(w, w.parts[0], t, builder, z, excl, 0, z.shape[0], lo_cm, hi_cm)
         if builder is not None:
             _keep(w, key, t)
-    counts = counts.reshape(_ROWS, nbins)[1:COUNT + 1]
-    n_points = counts.sum(axis=1)
-    first = np.argmax(counts > 0, axis=1)
+        counts = counts.reshape(_ROWS, nbins)[1:COUNT + 1]      # the scratch's: read before the lock goes
+        n_points = counts.sum(axis=1)
+        first = np.argmax(counts > 0, axis=1)
     out = np.where(n_points >= cfg.min_points, first + lo_cm, UNKNOWN_CM)
     return out.astype(np.uint16)
 
