@@ -304,6 +304,29 @@ def _wall_like(zm: np.ndarray, zp: np.ndarray, wts: np.ndarray) -> bool:
     return b < WALL_SLOPE and b < -4.0 * se
 
 
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with ``a @ x = b`` for the fits' small normal equations: LU (np.linalg.solve), and the
+    least-squares minimum-norm solution where ``a`` is singular; the same x as np.linalg.lstsq to
+    rounding, at a seventh of its cost (it was a tenth of a ground fit)."""
+    try:
+        x = np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(a, b, rcond=None)[0]
+    return x if np.all(np.isfinite(x)) else np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def _histogram(x: np.ndarray, weights: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """np.histogram(x, bins=edges, weights=weights)[0] (bins [e_k, e_k+1), the last one closed; values
+    outside dropped) by one binary search and np.bincount: np.histogram sorts the data when given
+    edges, a sixth of the scale fit's time. The sums may differ from its in the last bit."""
+    inside = (x >= edges[0]) & (x <= edges[-1])
+    if not inside.all():
+        x, weights = x[inside], weights[inside]
+    idx = np.searchsorted(edges, x, side="right") - 1
+    np.minimum(idx, edges.size - 2, out=idx)            # x == the last edge: the last bin
+    return np.bincount(idx, weights=weights, minlength=edges.size - 1)
+
+
 def _tukey_cost(zm: np.ndarray, zp: np.ndarray, raw: "_Raw", c: float) -> float:
     """Tukey biweight cost of the ground model over every measured pixel (those the plane misses
     count as full outliers), residuals normalised by the Z^2 stereo noise model."""
@@ -335,7 +358,7 @@ def _plane_normal(zm: np.ndarray, xs: np.ndarray, ys: np.ndarray, wts: np.ndarra
     v = None
     for _ in range(4):
         aw = a * w[:, None]
-        v = np.linalg.lstsq(aw.T @ a, aw.T @ q, rcond=None)[0]
+        v = _solve(aw.T @ a, aw.T @ q)
         r = q - a @ v
         mad = _median(np.abs(r[w > 0])) * 1.4826 + 1e-6
         u = r / (4.685 * mad)
@@ -470,15 +493,19 @@ class ScaleFusion:
                 n_cam, d_m = ground_plane_camera(range_m, roll, pitch, self.laser_pos_b, frame.mount, n_level)
                 if d_m > 0.0:
                     xn, yn = self._normalised_rays(intr, h, w)
+                    # The plane through the laser's spot, every pixel: the fit reads its own grid from it,
+                    # and it is the ground mask's unless the fit turns the plane.
+                    z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn, out=self._scratch((h, w))[3])
                     if not between_fits:
                         hit_c = laser_hit_camera(range_m, self.laser_pos_b, frame.mount)
                         level_n = n_cam
-                        raw, (n_cam, d_m) = self._fit_ground(depth, xn, yn, n_cam, d_m, hit_c)
+                        raw, (n_cam, d_m) = self._fit_ground(depth, xn, yn, n_cam, d_m, hit_c, z_pred_full)
                         fitted = True
                         # The slope found, kept in the levelled frame for the frames until the next fit.
                         self._ground_n_level = LEVEL_DOWN if n_cam is level_n else (
                             level_from_body(roll, pitch) @ body_from_camera(frame.mount) @ n_cam)
-                    z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn, out=self._scratch((h, w))[3])
+                        if n_cam is not level_n:
+                            z_pred_full = predicted_ground_depth(n_cam, d_m, xn, yn, out=z_pred_full)
                 elif between_fits:
                     between_fits = False          # the plane is behind the camera now: say why, as a fit would
             else:
@@ -567,22 +594,22 @@ class ScaleFusion:
         return self._rays
 
     def _fit_ground(self, depth: np.ndarray, xn: np.ndarray, yn: np.ndarray, n_cam: np.ndarray, d_m: float,
-                    hit_c: np.ndarray) -> tuple[_Raw | None, tuple[np.ndarray, float]]:
+                    hit_c: np.ndarray, z_level: np.ndarray) -> tuple[_Raw | None, tuple[np.ndarray, float]]:
         """Scale/offset from the ground, and the ground plane used (n_cam, d_m) in the camera frame.
 
         First with the level plane through the laser's spot; then, because a pure scale error leaves
         the *normal* of the measured ground unchanged, the normal is re-estimated from the camera's own
         ground points (slopes, attitude errors) and the plane made to pass through the laser's spot
-        again; the scale is refitted against that plane.
+        again; the scale is refitted against that plane. ``z_level``: the (n_cam, d_m) plane's depth at
+        every pixel (predicted_ground_depth), which the subsampled grid reads.
         """
         # Subsample to about FIT_SAMPLES *measured* pixels: in the dark only a few per cent of the image
         # has depth, and a fixed stride left the fit a hundred ground points (the scale jittered by 5 %).
         stride = max(1, int(math.sqrt(np.count_nonzero(np.isfinite(depth)) / FIT_SAMPLES)))
         zm2 = depth[::stride, ::stride].astype(np.float64)
-        gx, gy = np.meshgrid(xn[0, ::stride].astype(np.float64), yn[::stride, 0].astype(np.float64))
-        xs, ys = gx.ravel(), gy.ravel()
+        col_x, row_y = xn[:, ::stride].astype(np.float64), yn[::stride, :].astype(np.float64)
         level = (n_cam, d_m)
-        zp_level = predicted_ground_depth(n_cam, d_m, gx[:1], gy[:, :1])   # broadcast: the same values
+        zp_level = z_level[::stride, ::stride]         # the values predicted_ground_depth gives on the grid
         zp_best = zp_level.ravel().astype(np.float64)
         # Taking walls out only lowers the share measured: when even the share before that is too low
         # (the dark), the flatness test, most of this frame's cost there, cannot change the verdict.
@@ -591,6 +618,10 @@ class ScaleFusion:
             self._ground_problem = (f"ground barely measured: at most {100 * upper:.1f} % of it has depth "
                                    f"(at least {100 * MIN_GROUND_MEASURED:.0f} %)")
             return None, level
+        # The grid's rays, per sample: only once the ground is measured (in the dark, at stride 1, building
+        # them was a third of a frame that goes no further).
+        xs = np.broadcast_to(col_x, zm2.shape).ravel()
+        ys = np.broadcast_to(row_y, zm2.shape).ravel()
         flat = _too_flat_for_ground(zm2, zp_level, k=max(1, round(FLATNESS_SPAN_PX / stride)))
         zm = np.where(flat, np.nan, zm2).ravel()
         plane = level
@@ -675,7 +706,7 @@ class ScaleFusion:
         sig_all = np.maximum(zp_all, 1.0) ** 2
         # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
         bins = np.arange(-band, band + 0.005, 0.005)
-        hist, edges = np.histogram(lr_all[adm], bins=bins, weights=1.0 / sig_all[adm])
+        hist, edges = _histogram(lr_all[adm], 1.0 / sig_all[adm], bins), bins
         hist = np.convolve(hist, np.ones(5) / 5.0, mode="same")
         k = int(np.argmax(hist))
         l_mode = 0.5 * (edges[k] + edges[k + 1])
@@ -712,7 +743,7 @@ class ScaleFusion:
                 return None
             if fit_offset:
                 aw = a * wts[:, None]
-                sol = np.linalg.lstsq(aw.T @ a, aw.T @ zm, rcond=None)[0]
+                sol = _solve(aw.T @ a, aw.T @ zm)
                 scale, offset = float(sol[0]), float(np.clip(sol[1], -MAX_OFFSET_M, MAX_OFFSET_M))
                 if sol[1] != offset:  # offset hit its bound: refit the scale alone with it fixed
                     scale = float(np.sum(wts * zp * (zm - offset)) / np.sum(wts * zp * zp))

@@ -764,3 +764,42 @@ def test_a_dark_frame_is_refused_before_the_flatness_test_with_the_same_verdict(
     res = hover_update(f, dark, 0.0, 0, range_m, rcfg, mount)
     assert res.raw_scale is None and res.state == "unfused"
     assert res.reason.startswith("ground barely measured: at most") and "(at least 1 %)" in res.reason
+
+
+# --- the fit's fast helpers against what they replace -------------------------------------------
+def test_small_solve_is_lstsq_and_falls_back_where_singular():
+    from companion.fusion import _solve
+    rng = np.random.default_rng(5)
+    for n in (2, 3):
+        for _ in range(50):
+            a = rng.normal(size=(40, n))
+            m, b = a.T @ a, a.T @ rng.normal(size=40)           # normal equations, as the fits build them
+            np.testing.assert_allclose(_solve(m, b), np.linalg.lstsq(m, b, rcond=None)[0], rtol=1e-10, atol=1e-12)
+    singular = np.array([[1.0, 2.0], [2.0, 4.0]])            # a ground spanning no depth: one direction
+    np.testing.assert_allclose(_solve(singular, np.array([1.0, 2.0])),
+                               np.linalg.lstsq(singular, np.array([1.0, 2.0]), rcond=None)[0])
+
+
+def test_histogram_is_numpys_with_edges_including_the_ends():
+    from companion.fusion import _histogram
+    rng = np.random.default_rng(6)
+    edges = np.arange(-0.2323, 0.2323 + 0.005, 0.005)
+    x = np.concatenate([rng.uniform(-0.25, 0.25, 3000), edges, [edges[-1], edges[0], -1.0, 1.0]])
+    w = rng.uniform(0.1, 2.0, x.size)
+    np.testing.assert_allclose(_histogram(x, w, edges), np.histogram(x, bins=edges, weights=w)[0], rtol=1e-12)
+    ones = np.ones(x.size)                                    # whole counts: exactly numpy's, ties and all
+    assert np.array_equal(_histogram(x, ones, edges), np.histogram(x, bins=edges, weights=ones)[0])
+
+
+def test_the_fit_reads_its_grid_off_the_full_plane_bit_for_bit():
+    """The fit subsamples the plane's full-image prediction instead of predicting on its own grid:
+    the same values at every grid point (what keeps fits identical to before)."""
+    intr = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
+    xn = ((np.arange(640, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx))[None, :]
+    yn = ((np.arange(360, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy))[:, None]
+    for roll, pitch, stride in ((0.0, 0.0, 1), (0.05, -0.1, 6), (-0.2, 0.15, 7)):
+        n_cam, d_m = ground_plane_camera(1.4, roll, pitch, np.zeros(3), Mount(pitch_deg=-10.0))
+        full = predicted_ground_depth(n_cam, d_m, xn, yn)
+        grid = predicted_ground_depth(n_cam, d_m, xn[:, ::stride].astype(np.float64), yn[::stride].astype(np.float64))
+        assert np.array_equal(full[::stride, ::stride], grid, equal_nan=True)
+        assert np.isnan(full).any() and np.isfinite(full).any()   # both sides of the horizon
