@@ -305,14 +305,16 @@ def _wall_like(zm: np.ndarray, zp: np.ndarray, wts: np.ndarray) -> bool:
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with ``a @ x = b`` for the fits' small normal equations: LU (np.linalg.solve), and the
-    least-squares minimum-norm solution where ``a`` is singular; the same x as np.linalg.lstsq to
-    rounding, at a seventh of its cost (it was a tenth of a ground fit)."""
-    try:
+    """x with ``a @ x = b`` for the fits' small weighted normal equations (``a`` symmetric positive
+    semi-definite): LU (np.linalg.solve), the same x as np.linalg.lstsq to rounding at a seventh of its
+    cost (it was a tenth of a ground fit). Where ``a`` is close to singular (det / prod(diag) < 1e-9:
+    ground points on nearly one line) LU and lstsq's truncated SVD part ways, so lstsq answers there."""
+    diag = float(np.prod(np.diag(a)))
+    if diag > 0.0 and abs(float(np.linalg.det(a))) > 1e-9 * diag:
         x = np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(a, b, rcond=None)[0]
-    return x if np.all(np.isfinite(x)) else np.linalg.lstsq(a, b, rcond=None)[0]
+        if np.all(np.isfinite(x)):
+            return x
+    return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
 def _histogram(x: np.ndarray, weights: np.ndarray, edges: np.ndarray) -> np.ndarray:

@@ -803,3 +803,12 @@ def test_the_fit_reads_its_grid_off_the_full_plane_bit_for_bit():
         grid = predicted_ground_depth(n_cam, d_m, xn[:, ::stride].astype(np.float64), yn[::stride].astype(np.float64))
         assert np.array_equal(full[::stride, ::stride], grid, equal_nan=True)
         assert np.isnan(full).any() and np.isfinite(full).any()   # both sides of the horizon
+
+
+def test_small_solve_gives_lstsqs_answer_for_nearly_collinear_ground():
+    """Points almost on one line: LU would return a huge, arbitrary plane where lstsq truncates."""
+    from companion.fusion import _solve
+    x = np.linspace(-0.5, 0.5, 200)
+    a = np.stack([x, 0.3 + 1e-9 * np.sin(40 * x), np.ones_like(x)], axis=1)   # ys nearly constant
+    m, b = a.T @ a, a.T @ (0.7 + 0.1 * x)
+    np.testing.assert_array_equal(_solve(m, b), np.linalg.lstsq(m, b, rcond=None)[0])
