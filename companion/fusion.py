@@ -304,16 +304,39 @@ def _wall_like(zm: np.ndarray, zp: np.ndarray, wts: np.ndarray) -> bool:
     return b < WALL_SLOPE and b < -4.0 * se
 
 
+def _weighted_normal(cols: list, w: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The weighted least-squares normal equations ``(A^T W A, A^T W y)`` of the columns ``cols``
+    (None = a column of ones) from dot products: ``aw.T @ a`` on an n x 3 array took twice as long."""
+    wc = [w if c is None else w * c for c in cols]
+    k = len(cols)
+    m, rhs = np.empty((k, k)), np.empty(k)
+    for i in range(k):
+        for j in range(i, k):
+            m[i, j] = m[j, i] = float(wc[i].sum()) if cols[j] is None else float(wc[i] @ cols[j])
+        rhs[i] = float(wc[i] @ y)
+    return m, rhs
+
+
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with ``a @ x = b`` for the fits' small weighted normal equations (``a`` symmetric positive
-    semi-definite): LU (np.linalg.solve), the same x as np.linalg.lstsq to rounding at a seventh of its
-    cost (it was a tenth of a ground fit). Where ``a`` is close to singular (det / prod(diag) < 1e-9:
-    ground points on nearly one line) LU and lstsq's truncated SVD part ways, so lstsq answers there."""
-    diag = float(np.prod(np.diag(a)))
-    if diag > 0.0 and abs(float(np.linalg.det(a))) > 1e-9 * diag:
-        x = np.linalg.solve(a, b)
-        if np.all(np.isfinite(x)):
-            return x
+    """x with ``a @ x = b`` for the fits' 2x2 and 3x3 weighted normal equations (``a`` symmetric
+    positive semi-definite), by Cramer's rule in Python floats: the same x as np.linalg.lstsq to
+    rounding at a tenth of its cost (numpy's per-call overhead was a tenth of a ground fit). Where ``a``
+    is close to singular (det / prod(diag) < 1e-9: ground points on nearly one line) the explicit
+    inverse and lstsq's truncated SVD part ways, so lstsq answers there."""
+    m, v = a.tolist(), b.tolist()
+    if len(m) == 2:
+        (p, q), (_, r) = m
+        det, diag = p * r - q * q, p * r
+        if diag > 0.0 and abs(det) > 1e-9 * diag:
+            return np.array([(r * v[0] - q * v[1]) / det, (p * v[1] - q * v[0]) / det])
+    elif len(m) == 3:
+        (a0, a1, a2), (_, b1, b2), (_, _, c2) = m          # symmetric: the upper triangle
+        co0, co1, co2 = b1 * c2 - b2 * b2, a2 * b2 - a1 * c2, a1 * b2 - a2 * b1   # cofactors of row 0
+        det, diag = a0 * co0 + a1 * co1 + a2 * co2, a0 * b1 * c2
+        if diag > 0.0 and abs(det) > 1e-9 * diag:
+            co4, co5, co8 = a0 * c2 - a2 * a2, a1 * a2 - a0 * b2, a0 * b1 - a1 * a1
+            return np.array([co0 * v[0] + co1 * v[1] + co2 * v[2], co1 * v[0] + co4 * v[1] + co5 * v[2],
+                             co2 * v[0] + co5 * v[1] + co8 * v[2]]) / det
     return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
@@ -355,13 +378,12 @@ def _plane_normal(zm: np.ndarray, xs: np.ndarray, ys: np.ndarray, wts: np.ndarra
     z = zm[sel] - offset_m
     keep = z > 0
     q = 1.0 / z[keep]
-    a = np.stack([xs[sel][keep], ys[sel][keep], np.ones(q.size)], axis=1)
+    x, y = xs[sel][keep], ys[sel][keep]
     w = np.ones(q.size)
     v = None
     for _ in range(4):
-        aw = a * w[:, None]
-        v = _solve(aw.T @ a, aw.T @ q)
-        r = q - a @ v
+        v = _solve(*_weighted_normal([x, y, None], w, q))
+        r = q - (v[0] * x + v[1] * y + v[2])
         mad = _median(np.abs(r[w > 0])) * 1.4826 + 1e-6
         u = r / (4.685 * mad)
         w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
@@ -730,7 +752,6 @@ class ScaleFusion:
         s_n = 0.03
         wts = np.ones_like(zm)
         sig2 = sig ** 2                                     # loop invariants, computed once
-        a = np.stack([zp, np.ones_like(zp)], axis=1) if fit_offset else None
         for _ in range(8):
             prev = (scale, offset)
             r = (zm - (scale * zp + offset)) / sig
@@ -744,8 +765,7 @@ class ScaleFusion:
             if np.count_nonzero(wts) < MIN_GROUND_PX:
                 return None
             if fit_offset:
-                aw = a * wts[:, None]
-                sol = _solve(aw.T @ a, aw.T @ zm)
+                sol = _solve(*_weighted_normal([zp, None], wts, zm))
                 scale, offset = float(sol[0]), float(np.clip(sol[1], -MAX_OFFSET_M, MAX_OFFSET_M))
                 if sol[1] != offset:  # offset hit its bound: refit the scale alone with it fixed
                     scale = float(np.sum(wts * zp * (zm - offset)) / np.sum(wts * zp * zp))

@@ -812,3 +812,16 @@ def test_small_solve_gives_lstsqs_answer_for_nearly_collinear_ground():
     a = np.stack([x, 0.3 + 1e-9 * np.sin(40 * x), np.ones_like(x)], axis=1)   # ys nearly constant
     m, b = a.T @ a, a.T @ (0.7 + 0.1 * x)
     np.testing.assert_array_equal(_solve(m, b), np.linalg.lstsq(m, b, rcond=None)[0])
+
+
+def test_weighted_normal_equations_are_the_matrix_products():
+    from companion.fusion import _weighted_normal
+    rng = np.random.default_rng(9)
+    x, y, q, w = rng.normal(size=500), rng.normal(size=500), rng.normal(size=500), rng.uniform(size=500)
+    a = np.stack([x, y, np.ones(500)], axis=1)
+    m, rhs = _weighted_normal([x, y, None], w, q)
+    np.testing.assert_allclose(m, (a * w[:, None]).T @ a, rtol=1e-12)
+    np.testing.assert_allclose(rhs, (a * w[:, None]).T @ q, rtol=1e-12)
+    m2, rhs2 = _weighted_normal([x, None], w, q)
+    np.testing.assert_allclose(m2, (a[:, [0, 2]] * w[:, None]).T @ a[:, [0, 2]], rtol=1e-12)
+    np.testing.assert_allclose(rhs2, (a[:, [0, 2]] * w[:, None]).T @ q, rtol=1e-12)
