@@ -227,6 +227,19 @@ def _median(x: np.ndarray) -> float:
     return float((part[k - 1] + part[k]) / 2)
 
 
+def _relative_spread(x: np.ndarray) -> float:
+    """(p90 - p10) / max(median, 1e-6) of a 1-D array without NaN: np.percentile's linear
+    interpolation and np.median's middle from one partial sort (np.percentile's overhead alone was a
+    twentieth of a ground fit); the same to rounding."""
+    n = x.size
+    idx = [(q * (n - 1), math.floor(q * (n - 1))) for q in (0.1, 0.9)]
+    kth = {k for _, lo in idx for k in (lo, min(lo + 1, n - 1))} | {n // 2, max(n // 2 - (n % 2 == 0), 0)}
+    part = np.partition(x, sorted(kth))
+    p10, p90 = (part[lo] + (part[min(lo + 1, n - 1)] - part[lo]) * (v - lo) for v, lo in idx)
+    med = part[n // 2] if n % 2 else 0.5 * (part[n // 2 - 1] + part[n // 2])
+    return float((p90 - p10) / max(float(med), 1e-6))
+
+
 def _nanmedian3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """np.nanmedian of three arrays element by element (NaN where all three are): the median of
     three, or the mean of the two or the one that are not NaN. np.nanmedian takes 20x as long."""
@@ -746,8 +759,7 @@ class ScaleFusion:
         # (The spread is only needed when an offset may be fitted: three partial sorts per fit.)
         fit_offset = False
         if allow_offset:
-            p10, p90 = np.percentile(zp, (10, 90))            # one call: the same values as two
-            fit_offset = (p90 - p10) / max(_median(zp), 1e-6) >= OFFSET_MIN_SPREAD
+            fit_offset = _relative_spread(zp) >= OFFSET_MIN_SPREAD
         # IRLS, Tukey biweight on residuals normalised by the Z^2 noise model and a robust sigma.
         s_n = 0.03
         wts = np.ones_like(zm)

@@ -825,3 +825,12 @@ def test_weighted_normal_equations_are_the_matrix_products():
     m2, rhs2 = _weighted_normal([x, None], w, q)
     np.testing.assert_allclose(m2, (a[:, [0, 2]] * w[:, None]).T @ a[:, [0, 2]], rtol=1e-12)
     np.testing.assert_allclose(rhs2, (a[:, [0, 2]] * w[:, None]).T @ q, rtol=1e-12)
+
+
+def test_relative_spread_is_numpys_percentiles_over_the_median():
+    from companion.fusion import _relative_spread
+    rng = np.random.default_rng(10)
+    for n in (1, 2, 3, 10, 11, 999, 4000):
+        x = rng.lognormal(size=n)
+        p10, p90 = np.percentile(x, (10, 90))
+        assert _relative_spread(x) == pytest.approx((p90 - p10) / max(np.median(x), 1e-6), rel=1e-12)
