@@ -191,6 +191,7 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     """Run the real daemon for ``warmup_s + duration_s`` and measure the last ``duration_s``."""
     from sitl.fake_autopilot import FakeAutopilot, sine_pitch
     from .config import load_config
+    from . import geometry
     from .daemon import Daemon, make_pipeline
     from .link import MavlinkLink
     from .sources import open_range_source
@@ -325,6 +326,7 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
         "rss_growth_mb": growth, "rss_slope_mb_per_min": slope * 60.0,
         "rss_per_frame_bytes": slope * 2 ** 20 / max(1e-9, frames / window_s) if np.isfinite(slope) else None,
         "errors": summary["errors"], "violations": violations[:10],
+        "tables_ahead": geometry.ahead_state(),
     }
 
 
@@ -654,6 +656,15 @@ def flat_summary(res: dict) -> dict:
     }
 
 
+def _ahead_line(ahead: dict | None) -> str:
+    if not ahead:
+        return "  geometry tables built ahead: -"
+    if ahead["where"] == "process":
+        return (f"  geometry tables built ahead in process {ahead['pid']} (its RSS "
+                f"{_f(ahead['rss_mb'], '{:.0f}')} MiB, not in the daemon's below)")
+    return f"  geometry tables built ahead: {ahead['where']}"
+
+
 def table(res: dict) -> str:
     env, s = res["env"], res["summary"]
     lines = [f"companion bench  {res['resolution']}  CPU {env['cpu']} ({env['cores']} cores, torch threads "
@@ -674,6 +685,7 @@ def table(res: dict) -> str:
                   f"  HEARTBEAT {_f(full['heartbeat']['rate_hz'])} Hz (max gap {_f(full['heartbeat']['max_gap_ms'], '{:.0f}')}"
                   f" ms), DISTANCE_SENSOR {_f(full['distance_sensor']['rate_hz'], '{:.1f}')} Hz (max gap "
                   f"{_f(full['distance_sensor']['max_gap_ms'], '{:.0f}')} ms)",
+                  _ahead_line(full.get("tables_ahead")),
                   f"  RSS {_f(full['rss_mb_start'], '{:.1f}')} -> {_f(full['rss_mb_end'], '{:.1f}')} MiB, growth "
                   f"{_f(full['rss_growth_mb'])} MiB ({_f(full['rss_per_frame_bytes'], '{:.1f}')} B/frame)",
                   "", f"  {'stage':18s} {'p50 ms':>8s} {'p99 ms':>8s} {'IQR ms':>8s} {'max ms':>8s}"]

@@ -46,6 +46,8 @@ centimetres and the point count in one pass.
 
 from __future__ import annotations
 
+import atexit
+import logging
 import math
 import os
 import threading
@@ -61,10 +63,12 @@ from .errors import ConfigError, SourceError
 from .frame import Intrinsics, Mount, body_from_mount, level_from_body, rot_z
 from .workers import helper
 
+log = logging.getLogger("companion.geometry")
+
 __all__ = [
     "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
     "merge_distances", "camera_span_deg", "band_loop_distances_cm", "band_loop_layout",
-    "clear_cache", "prepare_tables", "prepare_tables_async",
+    "clear_cache", "prepare_tables", "prepare_tables_async", "use_table_process", "ahead_state",
 ]
 
 UNKNOWN_CM = 65535           # UINT16_MAX: not observed
@@ -197,6 +201,7 @@ class _Tables:
     k100: np.ndarray       # float32 HxW: horizontal cm per metre of Z
     r_band: np.ndarray     # float32 HxW: largest range (cm) at which the ray is still in the band
     nbins: int             # bins per row: min..max cm, then max + 1 (free)
+    slot: tuple | None = None   # (TableProcess, slot) when the arrays are a table process's shared slot
 
 
 _BLOCK_ROWS = 90           # rows per block: a block's temporaries fit a 2 MB L2 cache
@@ -264,8 +269,16 @@ _ROWS = COUNT + 2          # row 0: left of the layout, rows 1..72: elements, ro
 def clear_cache() -> None:
     """Forget the cached per-pixel tables and scratch arrays (tests; a new calibration)."""
     with _LOCK:
+        for t in _CACHE.values():
+            _release(t)
         _CACHE.clear()
         _WORK.clear()
+
+
+def _release(t: _Tables) -> None:
+    """A dropped table's shared slot goes back to its process (caller holds _LOCK)."""
+    if t.slot is not None:
+        t.slot[0].release(t.slot[1])
 
 
 def _table_key(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float, layout: SectorLayout,
@@ -291,7 +304,9 @@ def _keep(w: _Workspace, key: tuple, t: _Tables) -> None:
     _CACHE[key] = t
     if len(_CACHE) > _CACHE_SIZE:
         _, old = _CACHE.popitem(last=False)
-        if old.k100.shape == w.shape:
+        if old.slot is not None:
+            _release(old)
+        elif old.k100.shape == w.shape:
             w.spare.append(old)
 
 
@@ -630,16 +645,118 @@ def prepare_tables(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_
             t = w.new_tables(nbins)
             if w.ahead is None:
                 w.ahead = _Scratch((min(_BLOCK_ROWS, shape[0]), shape[1]))
-        builder = _TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins)
-        for r0, r1 in _halves(*shape):
-            for b0, b1 in _blocks(r0, r1):
-                builder.block(w.ahead, b0, b1, t)
+        _build(_TableBuilder(intrinsics, mount, roll_rad, pitch_rad, layout, cfg, nbins), w.ahead, t,
+               _halves(*shape))
     with _LOCK:
         if key in _CACHE:                    # the call came first and built its own
             w.spare.append(t)
             return False
         _keep(w, key, t)
     return True
+
+
+def _build(builder: _TableBuilder, scratch: _Scratch, t: _Tables, halves: list[tuple[int, int]]) -> None:
+    """All of ``t``'s rows, on the blocks the call builds them on (``halves``: the call's split)."""
+    for r0, r1 in halves:
+        for b0, b1 in _blocks(r0, r1):
+            builder.block(scratch, b0, b1, t)
+
+
+# The table process (companion/geometry_proc.py): started on the first build ahead, one per process.
+_PROC_LOCK = threading.Lock()
+_PROC = None                # TableProcess, or None
+_PROC_WANTED = True         # use_table_process(False): build ahead on the thread instead
+_PROC_SLOTS = _CACHE_SIZE + 2   # shared slots (12 bytes a pixel each): a full cache of them, one in flight
+AHEAD_WAIT_S = 0.5          # a build ahead not back by then is given up on (the call builds its own)
+
+
+def use_table_process(enabled: bool) -> None:
+    """Build tables ahead in a process of their own (the default) or on a thread of this one."""
+    global _PROC, _PROC_WANTED
+    with _PROC_LOCK:
+        _PROC_WANTED = enabled
+        proc, _PROC = _PROC, None
+    if proc is not None:
+        proc.close()
+
+
+def _table_process(shape: tuple[int, int]):
+    """The running table process for images of ``shape``, starting it if need be; None: build on the
+    thread (turned off, one core, another image size, not ready yet, or it could not start or died)."""
+    global _PROC, _PROC_WANTED
+    with _PROC_LOCK:
+        if not _PROC_WANTED:
+            return None
+        if _PROC is None:
+            from .geometry_proc import TableProcess
+            try:
+                _PROC = TableProcess(shape, _PROC_SLOTS)
+            except OSError as e:
+                log.warning("geometry table process could not start (%s): tables are built on a thread", e)
+                _PROC_WANTED = False
+                return None
+        proc = _PROC
+    return proc if proc.shape == shape and proc.ready.is_set() and not proc.dead else None
+
+
+def ahead_state() -> dict:
+    """Where tables are built ahead now: {"where": "process" | "thread" | "none", "pid", "rss_mb"} (the
+    worker's pid and resident size, for the bench's report)."""
+    if _PARTS < 2:
+        return {"where": "none", "pid": None, "rss_mb": None}
+    with _PROC_LOCK:
+        proc = _PROC
+    if proc is None or proc.dead or not proc.ready.is_set():
+        return {"where": "thread", "pid": None, "rss_mb": None}
+    rss = None
+    try:
+        with open(f"/proc/{proc.pid}/status") as f:
+            rss = next((int(line.split()[1]) / 1024.0 for line in f if line.startswith("VmRSS:")), None)
+    except OSError:
+        pass
+    return {"where": "process", "pid": proc.pid, "rss_mb": rss}
+
+
+def _close_process() -> None:
+    with _PROC_LOCK:
+        proc = _PROC
+    if proc is not None:
+        proc.close()
+
+
+def _forget_process_in_child() -> None:
+    """A forked child shares the parent's worker pipes and slots: it must not use them (it starts its
+    own worker), nor keep tables in slots the parent's worker will overwrite. Only this thread runs in
+    the child, so the cache is edited without its lock."""
+    global _PROC, _PROC_LOCK
+    _PROC, _PROC_LOCK = None, threading.Lock()
+    for key in [k for k, t in _CACHE.items() if t.slot is not None]:
+        del _CACHE[key]
+
+
+atexit.register(_close_process)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_process_in_child)
+
+
+def _install(proc, key: tuple, shape: tuple[int, int], nbins: int, done: Future, outer: Future) -> None:
+    """The table process's reply: cache the slot's tables (or give the slot back), then tell the waiter."""
+    installed = False
+    try:
+        ok, slot, err = done.result()
+        with _LOCK:
+            if ok and key not in _CACHE:
+                base, k100, r_band = proc.tables[slot]
+                _keep(_workspace(shape), key, _Tables(base, k100, r_band, nbins, slot=(proc, slot)))
+                installed = True
+            elif slot is not None:
+                proc.release(slot)
+        if not ok:
+            log.debug("geometry table process: %s", err)
+    except Exception:  # noqa: BLE001 - never leave the waiter hanging; the call builds its own tables
+        log.exception("geometry table process reply")
+    finally:
+        outer.set_result(installed)
 
 
 def _prepare_quietly(*args) -> bool:
@@ -651,11 +768,27 @@ def _prepare_quietly(*args) -> bool:
 
 def prepare_tables_async(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
                          layout: SectorLayout, cfg: ObstacleConfig) -> "Future[bool] | None":
-    """:func:`prepare_tables` on the geometry's own table thread, so the build runs beside the caller's
-    other work (the pipeline's enhancer and fusion); wait on the future before the call. None on one
-    core, where there is nothing to run it beside. Never raises: a failed build is simply not cached."""
+    """:func:`prepare_tables` beside the caller's other work (the pipeline's enhancer and fusion): in the
+    table process (companion/geometry_proc.py) once it runs, else on the geometry's table thread. Wait
+    on the future before the call; True once the tables are cached. None on one core, where there is
+    nothing to run it beside. Never raises: a failed build is simply not cached."""
     if _PARTS < 2:
         return None
+    shape = (intrinsics.height, intrinsics.width)
+    proc = _table_process(shape)
+    if proc is not None:
+        key = _table_key(intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
+        with _LOCK:
+            cached = key in _CACHE
+        if cached:
+            outer: Future = Future()
+            outer.set_result(False)
+            return outer
+        done = proc.submit((intrinsics, mount, float(roll_rad), float(pitch_rad), layout, cfg, _halves(*shape)))
+        if done is not None:
+            outer = Future()
+            done.add_done_callback(lambda d: _install(proc, key, shape, _nbins(cfg), d, outer))
+            return outer
     return helper("geometry-tables").submit(_prepare_quietly, intrinsics, mount, roll_rad, pitch_rad, layout, cfg)
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import TimeoutError as FuturesTimeout
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -173,7 +174,10 @@ class Pipeline:
 
         layout = self.layout_for(frame)
         if tables is not None:
-            tables.result()
+            try:
+                tables.result(timeout=geometry.AHEAD_WAIT_S)
+            except FuturesTimeout:    # a stuck build ahead: the call builds its own tables
+                pass
         distances = geometry.obstacle_distances_cm(frame.depth_m, frame.intrinsics, frame.mount,
                                                    roll, pitch, layout, self.cfg.obstacle,
                                                    exclude_mask=exclude)

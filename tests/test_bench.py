@@ -82,6 +82,7 @@ def test_full_path_run_with_the_real_daemon(tmp_path):
     assert not full["errors"]
     assert np.isfinite(res["rss_growth_mb"])
     assert res["env"]["git_commit"]
+    assert full["tables_ahead"]["where"] in ("process", "thread", "none")   # says where the tables were built
 
 
 def test_model_part_compares_against_eager_fp32():

@@ -17,6 +17,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -641,11 +642,9 @@ def _cached_tables(key):
         return tuple(getattr(t, k).copy() for k in ("base", "k100", "r_band"))
 
 
-@pytest.mark.parametrize("size", [(640, 360), (672, 376), (320, 180), (64, 40)])
-def test_tables_built_ahead_are_those_the_call_builds_and_change_nothing(size):
-    """prepare_tables (the pipeline runs it beside the fusion) caches the same tables bit for bit as
-    obstacle_distances_cm builds for itself, for image heights that do and do not split into whole
-    blocks, and the distances are the same whether the tables were built ahead or not."""
+def _cases_built_inline(size, per_layout):
+    """Random mounts and attitudes at one image size, both layouts: (the call's arguments, depth, cache key,
+    the distances and the tables the call builds for itself), the cache cleared after each."""
     w, h = size
     intr = Intrinsics(0.45 * w, 0.45 * w, (w - 1) / 2.0, (h - 1) / 2.0, w, h)
     rng = np.random.default_rng(w + h)
@@ -653,22 +652,29 @@ def test_tables_built_ahead_are_those_the_call_builds_and_change_nothing(size):
     depth = rng.uniform(0.2, 25.0, (h, w)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.2] = np.nan
     for kind in ("fov", "px4"):
-        for _ in range(3):
+        for _ in range(per_layout):
             mount = Mount(yaw_deg=float(rng.uniform(-30, 30)), pitch_deg=float(rng.uniform(-40, 10)))
             roll, pitch = (float(v) for v in rng.uniform(-0.4, 0.4, 2))
-            layout = geometry.make_layout(kind, [(intr, mount)])
-            key = geometry._table_key(intr, mount, roll, pitch, layout, cfg)
+            args = (intr, mount, roll, pitch, geometry.make_layout(kind, [(intr, mount)]), cfg)
+            key = geometry._table_key(*args)
             geometry.clear_cache()
-            inline = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg)
+            inline = geometry.obstacle_distances_cm(depth, *args)
             built_inline = _cached_tables(key)
             geometry.clear_cache()
-            assert geometry.prepare_tables(intr, mount, roll, pitch, layout, cfg) is True
-            assert geometry.prepare_tables(intr, mount, roll, pitch, layout, cfg) is False   # cached now
-            built_ahead = _cached_tables(key)
-            for a, b in zip(built_inline, built_ahead):
-                assert np.array_equal(a, b, equal_nan=True), (size, kind)
-            ahead = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg)
-            assert np.array_equal(inline, ahead), (size, kind)
+            yield args, depth, key, inline, built_inline
+
+
+@pytest.mark.parametrize("size", [(640, 360), (672, 376), (320, 180), (64, 40)])
+def test_tables_built_ahead_are_those_the_call_builds_and_change_nothing(size):
+    """prepare_tables (the pipeline runs it beside the fusion) caches the same tables bit for bit as
+    obstacle_distances_cm builds for itself, for image heights that do and do not split into whole
+    blocks, and the distances are the same whether the tables were built ahead or not."""
+    for args, depth, key, inline, built_inline in _cases_built_inline(size, 3):
+        assert geometry.prepare_tables(*args) is True
+        assert geometry.prepare_tables(*args) is False   # cached now
+        for a, b in zip(built_inline, _cached_tables(key)):
+            assert np.array_equal(a, b, equal_nan=True), (size, args[4].kind)
+        assert np.array_equal(inline, geometry.obstacle_distances_cm(depth, *args)), (size, args[4].kind)
 
 
 def test_tables_built_ahead_on_another_thread_while_frames_are_processed():
@@ -694,3 +700,84 @@ def test_tables_built_ahead_on_another_thread_while_frames_are_processed():
             pending.result()
         assert np.array_equal(geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg),
                               expected[i])
+
+
+def _ready_table_process(shape):
+    """The geometry's table process for ``shape``, started and waited for (a fresh one per test)."""
+    geometry.use_table_process(False)
+    geometry.use_table_process(True)
+    geometry.clear_cache()
+    deadline = time.monotonic() + 30.0
+    while geometry._table_process(shape) is None:
+        assert time.monotonic() < deadline, "the table process did not start"
+        time.sleep(0.05)
+    return geometry._PROC
+
+
+@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
+@pytest.mark.parametrize("size", [(640, 360), (320, 180), (64, 40)])
+def test_tables_built_in_the_table_process_are_those_the_call_builds(size):
+    """The worker process builds into shared memory with the same code on the same row blocks (the
+    parent's split, sent with each request): the same tables bit for bit, the same distances."""
+    proc = _ready_table_process(size[::-1])
+    try:
+        for args, depth, key, inline, built_inline in _cases_built_inline(size, 4):
+            assert geometry.prepare_tables_async(*args).result(timeout=30) is True
+            with geometry._LOCK:
+                assert geometry._CACHE[key].slot is not None and geometry._CACHE[key].slot[0] is proc
+            for a, b in zip(built_inline, _cached_tables(key)):
+                assert np.array_equal(a, b, equal_nan=True), (size, args[4].kind)
+            assert np.array_equal(geometry.obstacle_distances_cm(depth, *args), inline), (size, args[4].kind)
+        geometry.clear_cache()
+        assert proc.free_slots() == proc.slots            # every slot given back
+    finally:
+        geometry.use_table_process(True)
+
+
+@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
+def test_a_dead_table_process_falls_back_to_the_thread_and_leaves_nothing_behind():
+    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
+    mount, cfg = Mount(), ObstacleConfig()
+    layout = geometry.make_layout("fov", [(intr, mount)])
+    depth = np.full((90, 160), 4.0, np.float32)
+    proc = _ready_table_process((90, 160))
+    path = proc._path
+    assert not os.path.exists(path)                     # unlinked once both sides had it mapped
+    try:
+        proc._proc.kill()
+        proc._reader.join(timeout=10)
+        assert proc.dead
+        fut = geometry.prepare_tables_async(intr, mount, 0.05, 0.0, layout, cfg)
+        assert fut is not None and fut.result(timeout=30) is True      # built on the thread instead
+        d = geometry.obstacle_distances_cm(depth, intr, mount, 0.05, 0.0, layout, cfg)
+        assert 390 <= int(d[36]) <= 400                                # the wall 4 m ahead
+    finally:
+        geometry.use_table_process(True)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork") or geometry._PARTS < 2, reason="fork, two cores")
+def test_a_forked_child_drops_the_parents_shared_tables_and_still_gets_its_distances():
+    """Tables in the parent's shared slots would change under a forked child when the parent's worker
+    reuses the slot: the child forgets them (and the worker) and builds its own."""
+    script = textwrap.dedent("""
+        import os, signal, time, numpy as np
+        from companion import geometry as g
+        from companion.config import ObstacleConfig
+        from companion.frame import Intrinsics, Mount
+        intr, cfg = Intrinsics(300., 300., 320., 180., 640, 360), ObstacleConfig()
+        layout = g.make_layout("fov", [(intr, Mount())])
+        z = np.full((360, 640), 5.0, np.float32)
+        while g._table_process((360, 640)) is None:
+            time.sleep(0.05)
+        assert g.prepare_tables_async(intr, Mount(), 0.01, 0.0, layout, cfg).result(timeout=30)
+        assert any(t.slot is not None for t in g._CACHE.values())
+        pid = os.fork()
+        if pid == 0:
+            signal.alarm(20)
+            ok = not any(t.slot is not None for t in g._CACHE.values()) and g._PROC is None
+            d = g.obstacle_distances_cm(z, intr, Mount(), 0.01, 0.0, layout, cfg)
+            os._exit(0 if ok and 499 <= int(d.min()) <= 500 else 3)
+        print(os.waitpid(pid, 0)[1])
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=90, check=True)
+    assert done.stdout.strip() == "0", done.stdout + done.stderr
