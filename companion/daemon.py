@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import geometry
 from .config import Config, load_config, parse_override
 from .errors import SourceError
 from .frame import Attitude, DepthFrame, RangeSample
@@ -346,6 +347,9 @@ def make_pipeline(cfg: Config) -> Pipeline:
     if cfg.fusion.enabled and cfg.rangefinder.source != "none":
         from .fusion import ScaleFusion
         fusion = ScaleFusion(cfg.fusion, cfg.rangefinder, cfg.camera)
+    from .sources.files import output_size
+    width, height = output_size(cfg.camera)
+    geometry.start_table_process((height, width))     # ready before the first frame
     return Pipeline(cfg, enhancer, fusion)
 
 

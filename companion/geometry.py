@@ -68,7 +68,8 @@ log = logging.getLogger("companion.geometry")
 __all__ = [
     "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
     "merge_distances", "camera_span_deg", "band_loop_distances_cm", "band_loop_layout",
-    "clear_cache", "prepare_tables", "prepare_tables_async", "use_table_process", "ahead_state",
+    "clear_cache", "prepare_tables", "prepare_tables_async", "use_table_process", "start_table_process",
+    "ahead_state",
 ]
 
 UNKNOWN_CM = 65535           # UINT16_MAX: not observed
@@ -678,6 +679,14 @@ def use_table_process(enabled: bool) -> None:
         proc, _PROC = _PROC, None
     if proc is not None:
         proc.close()
+
+
+def start_table_process(shape: tuple[int, int]) -> None:
+    """Start the table process for images of ``shape`` (height, width) now, so that it is ready by the
+    first frame (its start-up, 0.3 s of a core, then does not land on the first frames). Does nothing
+    on one core, when turned off, or when one runs already."""
+    if _PARTS >= 2:
+        _table_process(shape)
 
 
 def _table_process(shape: tuple[int, int]):
