@@ -57,6 +57,28 @@ def _recv(stream):
     return pickle.loads(data) if len(data) == n else None
 
 
+def _shared_file(size: int) -> tuple[str, mmap.mmap]:
+    """A file of ``size`` bytes, its blocks allocated now, mapped: in /dev/shm (memory) where there is
+    room, else in the temporary folder. Allocated up front because a tmpfs that fills up later (a
+    container's 64 MB /dev/shm) answers a write with SIGBUS instead of an error."""
+    folders = (["/dev/shm"] if os.path.isdir("/dev/shm") else []) + [None]
+    last: OSError | None = None
+    for folder in folders:
+        fd, path = tempfile.mkstemp(prefix="companion-tables-", dir=folder)
+        try:
+            if hasattr(os, "posix_fallocate"):
+                os.posix_fallocate(fd, 0, size)
+            else:
+                os.ftruncate(fd, size)
+            return path, mmap.mmap(fd, size)
+        except OSError as e:
+            last = e
+            os.unlink(path)
+        finally:
+            os.close(fd)
+    raise last or OSError("no folder for the shared tables")
+
+
 class TableProcess:
     """The worker process and ``slots`` shared table slots for images of ``shape``.
 
@@ -69,13 +91,7 @@ class TableProcess:
         self.shape, self.slots = shape, slots
         h, w = shape
         size = slots * _ARRAYS * h * w * 4
-        folder = "/dev/shm" if os.path.isdir("/dev/shm") else None      # memory, not a disk, where it can
-        fd, self._path = tempfile.mkstemp(prefix="companion-tables-", dir=folder)
-        try:
-            os.ftruncate(fd, size)
-            self._mm = mmap.mmap(fd, size)
-        finally:
-            os.close(fd)
+        self._path, self._mm = _shared_file(size)
         self.tables = _views(self._mm, h, w, slots)
         self._free = list(range(slots))
         self._pending: dict[int, Future] = {}
@@ -83,6 +99,7 @@ class TableProcess:
         self._lock = threading.Lock()
         self.ready = threading.Event()
         self.dead = False
+        self._closing = False
         env = dict(os.environ)
         # The worker imports this package from wherever this process did.
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -133,7 +150,7 @@ class TableProcess:
     def close(self) -> None:
         """Stop the worker (it exits at EOF) and drop the shared file's name."""
         with self._lock:
-            self.dead = True
+            self.dead = self._closing = True
         try:
             self._proc.stdin.close()
         except OSError:
@@ -176,6 +193,9 @@ class TableProcess:
         if not self.ready.is_set():
             log.warning("geometry table process did not start (exit code %s): tables are built on a thread",
                         self._proc.poll())
+        elif not self._closing:
+            log.warning("geometry table process %d exited (code %s): tables are built on a thread",
+                        self._proc.pid, self._proc.wait())
         for fut in pending.values():
             fut.set_result((False, None, "geometry table process exited"))
 

@@ -781,3 +781,25 @@ def test_a_forked_child_drops_the_parents_shared_tables_and_still_gets_its_dista
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=90, check=True)
     assert done.stdout.strip() == "0", done.stdout + done.stderr
+
+
+def test_shared_tables_file_falls_back_when_dev_shm_is_full(monkeypatch):
+    """A full /dev/shm (a container's 64 MB) is refused up front, not met later as SIGBUS: the file
+    goes to the temporary folder instead, allocated and mapped."""
+    from companion import geometry_proc
+    real = os.posix_fallocate
+
+    def full_shm(fd, offset, size):
+        if os.readlink(f"/proc/self/fd/{fd}").startswith("/dev/shm/"):
+            raise OSError(28, "No space left on device")
+        return real(fd, offset, size)
+
+    monkeypatch.setattr(os, "posix_fallocate", full_shm)
+    path, mm = geometry_proc._shared_file(1 << 20)
+    try:
+        assert not path.startswith("/dev/shm/") and os.path.getsize(path) == 1 << 20
+        mm[:4] = b"abcd"
+        assert mm[:4] == b"abcd"
+    finally:
+        mm.close()
+        os.unlink(path)
