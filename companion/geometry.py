@@ -663,7 +663,8 @@ def _build(builder: _TableBuilder, scratch: _Scratch, t: _Tables, halves: list[t
             builder.block(scratch, b0, b1, t)
 
 
-# The table process (companion/geometry_proc.py): started on the first build ahead, one per process.
+# The table process (companion/geometry_proc.py): one per process, started with the pipeline
+# (start_table_process) or by the first build ahead.
 _PROC_LOCK = threading.Lock()
 _PROC = None                # TableProcess, or None
 _PROC_WANTED = True         # use_table_process(False): build ahead on the thread instead
