@@ -271,13 +271,32 @@ def _nanmedian3x3(a: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
     idx = np.flatnonzero(some & where if where is not None else some)
     centre = (idx // w + 1) * (w + 2) + idx % w + 1          # the pixel in the padded image
     offsets = np.array([i * (w + 2) + j for i in (-1, 0, 1) for j in (-1, 0, 1)])
-    st = np.sort(p[centre[:, None] + offsets[None, :]], axis=1)   # NaN last
-    n = np.count_nonzero(np.isfinite(st), axis=1)
-    lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[:, None], 1)[:, 0]
-    hi = np.take_along_axis(st, (n // 2)[:, None], 1)[:, 0]
+    nb = p[offsets[:, None] + centre[None, :]]              # 9 x N: the neighbours, one row each
+    missing = np.isnan(nb)
+    n = 9 - np.count_nonzero(missing, axis=0)
+    nb[missing] = np.inf                                    # sorted last; only the first n are read
+    st = _sort9(nb)
+    lo = np.take_along_axis(st, np.maximum((n - 1) // 2, 0)[None, :], 0)[0]
+    hi = np.take_along_axis(st, (n // 2)[None, :], 0)[0]
     out = np.full(h * w, np.nan, dtype=a.dtype)
     out[idx] = np.where(n > 0, 0.5 * (lo + hi), np.nan)
     return out.reshape(h, w)
+
+
+# An optimal 9-input sorting network (25 comparators); tests/test_fusion.py checks it sorts every 0-1
+# input, so it sorts every input. np.sort along a 9-wide axis spent 100 ns a row on overheads.
+_SORT9 = ((0, 3), (1, 7), (2, 5), (4, 8), (0, 7), (2, 4), (3, 8), (5, 6), (0, 2), (1, 3), (4, 5), (7, 8),
+          (1, 4), (3, 6), (5, 7), (0, 1), (2, 4), (3, 5), (6, 8), (2, 3), (4, 5), (6, 7), (1, 2), (3, 4), (5, 6))
+
+
+def _sort9(v: np.ndarray) -> np.ndarray:
+    """Each column of a 9 x N array sorted (no NaN: min and max would spread it), as a new array."""
+    rows = list(v)
+    for i, j in _SORT9:
+        low = np.minimum(rows[i], rows[j])
+        rows[j] = np.maximum(rows[i], rows[j])
+        rows[i] = low
+    return np.stack(rows)
 
 
 def near_field_m(nearest_m: float) -> float:

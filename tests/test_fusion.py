@@ -834,3 +834,30 @@ def test_relative_spread_is_numpys_percentiles_over_the_median():
         x = rng.lognormal(size=n)
         p10, p90 = np.percentile(x, (10, 90))
         assert _relative_spread(x) == pytest.approx((p90 - p10) / max(np.median(x), 1e-6), rel=1e-12)
+
+
+def test_the_nine_input_sorting_network_sorts_everything():
+    """By the 0-1 principle a comparator network that sorts all 512 inputs of 0s and 1s sorts all inputs."""
+    import itertools
+    from companion.fusion import _sort9
+    zero_one = np.array(list(itertools.product((0.0, 1.0), repeat=9))).T        # 9 x 512
+    assert np.array_equal(_sort9(zero_one), np.sort(zero_one, axis=0))
+    rng = np.random.default_rng(12)
+    v = rng.normal(size=(9, 1000))
+    v[rng.random(v.shape) < 0.3] = np.inf
+    assert np.array_equal(_sort9(v), np.sort(v, axis=0))
+
+
+def test_nanmedian3x3_is_numpys_nanmedian_of_each_neighbourhood():
+    from companion.fusion import _nanmedian3x3
+    rng = np.random.default_rng(13)
+    a = rng.normal(size=(30, 41))
+    a[rng.random(a.shape) < 0.6] = np.nan
+    where = rng.random(a.shape) < 0.7
+    got = _nanmedian3x3(a, where)
+    p = np.pad(a, 1, constant_values=np.nan)
+    for v, u in zip(*np.nonzero(where)):
+        block = p[v:v + 3, u:u + 3]
+        want = np.nanmedian(block) if np.isfinite(block).any() else np.nan
+        assert got[v, u] == want or (np.isnan(got[v, u]) and np.isnan(want)), (v, u)
+    assert np.isnan(got[~where]).all()
