@@ -572,6 +572,15 @@ def _restamped(inputs, fps: float, t0_s: float = 0.0):
                dataclasses.replace(attitude, t_s=t), t + (now_s - frame.t_s), truth)
 
 
+def _await_table_process(timeout_s: float = 10.0) -> None:
+    """Wait (up to ``timeout_s``) for the geometry's table process that make_pipeline starts: in flight
+    it has been running since start-up, so its own start (0.3 s of a core) is not the path's cost."""
+    from . import geometry
+    deadline = time.monotonic() + timeout_s
+    while geometry.ahead_state()["where"] == "thread" and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
 def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 16, passes: int = 3,
                  fps: float = 100.0, fit_hz: float = FIT_HZ_SHOWN) -> dict:
     """``ScaleFusion.update`` on the fusion measurements' yard flight (sitl.measure.fusion_inputs: the
@@ -605,6 +614,8 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
     def path(inputs):
         # Built as the daemon builds it; the laser is the simulated one whose samples the flight carries.
         cfg, times = load_config(None, {"rangefinder.source": "sim", "fusion.fit_hz": 0.0}), []
+        make_pipeline(cfg)
+        _await_table_process()
         for _ in range(passes):
             geometry.clear_cache()
             pipe = make_pipeline(cfg)
