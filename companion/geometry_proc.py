@@ -19,6 +19,7 @@ import logging
 import mmap
 import os
 import pickle
+import signal
 import struct
 import subprocess
 import sys
@@ -202,6 +203,10 @@ class TableProcess:
 
 # --- worker side ---------------------------------------------------------------------------------
 def main(argv: list[str]) -> int:
+    # A service stop (systemd signals the whole group) or a Ctrl-C is for the daemon: it closes this
+    # worker's pipe on its way out, and the worker leaves at EOF, after the daemon's last frame.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     path, h, w, slots = argv[0], int(argv[1]), int(argv[2]), int(argv[3])
     from . import geometry
     with open(path, "r+b") as f:
@@ -230,5 +235,5 @@ def main(argv: list[str]) -> int:
 if __name__ == "__main__":
     try:
         sys.exit(main(sys.argv[1:]))
-    except (BrokenPipeError, KeyboardInterrupt):     # the parent went away mid-reply: nothing to say
+    except BrokenPipeError:                           # the parent went away mid-reply: nothing to say
         sys.exit(0)

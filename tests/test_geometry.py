@@ -735,6 +735,27 @@ def test_tables_built_in_the_table_process_are_those_the_call_builds(size):
 
 
 @pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
+def test_the_table_process_outlives_a_service_stop_signal_until_its_pipe_closes():
+    """systemd's stop signals the whole group: the worker leaves it to the daemon, which closes its pipe."""
+    import signal
+    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
+    mount, cfg = Mount(), ObstacleConfig()
+    layout = geometry.make_layout("fov", [(intr, mount)])
+    proc = _ready_table_process((90, 160))
+    try:
+        os.kill(proc.pid, signal.SIGTERM)
+        time.sleep(0.3)
+        assert proc._proc.poll() is None and not proc.dead
+        assert geometry.prepare_tables_async(intr, mount, 0.07, 0.0, layout, cfg).result(timeout=30) is True
+        with geometry._LOCK:
+            assert geometry._CACHE[geometry._table_key(intr, mount, 0.07, 0.0, layout, cfg)].slot is not None
+        proc.close()
+        assert proc._proc.poll() is not None             # gone once its pipe closed
+    finally:
+        geometry.use_table_process(True)
+
+
+@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
 def test_a_dead_table_process_falls_back_to_the_thread_and_leaves_nothing_behind():
     intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
     mount, cfg = Mount(), ObstacleConfig()
