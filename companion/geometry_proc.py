@@ -65,7 +65,11 @@ def _shared_file(size: int) -> tuple[str, mmap.mmap]:
     folders = (["/dev/shm"] if os.path.isdir("/dev/shm") else []) + [None]
     last: OSError | None = None
     for folder in folders:
-        fd, path = tempfile.mkstemp(prefix="companion-tables-", dir=folder)
+        try:
+            fd, path = tempfile.mkstemp(prefix="companion-tables-", dir=folder)
+        except OSError as e:                        # not writable here (a read-only /dev/shm)
+            last = e
+            continue
         try:
             if hasattr(os, "posix_fallocate"):
                 os.posix_fallocate(fd, 0, size)

@@ -824,3 +824,22 @@ def test_shared_tables_file_falls_back_when_dev_shm_is_full(monkeypatch):
     finally:
         mm.close()
         os.unlink(path)
+
+
+def test_shared_tables_file_falls_back_when_dev_shm_is_not_writable(monkeypatch):
+    import tempfile
+    from companion import geometry_proc
+    real = tempfile.mkstemp
+
+    def read_only_shm(*args, dir=None, **kwargs):
+        if dir == "/dev/shm":
+            raise PermissionError(13, "Permission denied", "/dev/shm")
+        return real(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(tempfile, "mkstemp", read_only_shm)
+    path, mm = geometry_proc._shared_file(4096)
+    try:
+        assert not path.startswith("/dev/shm/") and os.path.getsize(path) == 4096
+    finally:
+        mm.close()
+        os.unlink(path)
