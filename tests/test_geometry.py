@@ -843,3 +843,27 @@ def test_shared_tables_file_falls_back_when_dev_shm_is_not_writable(monkeypatch)
     finally:
         mm.close()
         os.unlink(path)
+
+
+@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
+def test_no_free_slot_or_another_image_size_builds_on_the_thread():
+    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
+    big = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
+    mount, cfg = Mount(), ObstacleConfig()
+    proc = _ready_table_process((90, 160))
+    try:
+        for camera, roll in ((big, 0.03), (intr, 0.04)):
+            layout = geometry.make_layout("fov", [(camera, mount)])
+            if camera is intr:
+                with proc._lock:
+                    taken, proc._free = proc._free, []          # every slot in use
+            try:
+                assert geometry.prepare_tables_async(camera, mount, roll, 0.0, layout, cfg).result(timeout=30) is True
+            finally:
+                if camera is intr:
+                    with proc._lock:
+                        proc._free = taken
+            with geometry._LOCK:
+                assert geometry._CACHE[geometry._table_key(camera, mount, roll, 0.0, layout, cfg)].slot is None
+    finally:
+        geometry.use_table_process(True)

@@ -121,3 +121,27 @@ def test_time_usec_never_steps_back_after_the_unknown_message(core):
     unknown = core.on_tick(1.25)
     late = core.on_frame(frame(1.245, 2), None, None, 1.26)   # captured before, processed after
     assert late.obstacle["time_usec"] > unknown["time_usec"]
+
+
+def test_a_build_ahead_that_never_comes_back_costs_at_most_the_wait(core, monkeypatch):
+    """A stuck table build (a hung worker) must not stall the frame path: after geometry.AHEAD_WAIT_S the
+    geometry call builds its own tables and the message is the one a fresh call gives."""
+    import threading
+    from concurrent.futures import Future
+    from companion import geometry
+    monkeypatch.setattr(geometry, "prepare_tables_async", lambda *a, **k: Future())   # never completes
+    monkeypatch.setattr(geometry, "AHEAD_WAIT_S", 0.05)
+    geometry.clear_cache()
+    done = []
+    worker = threading.Thread(target=lambda: done.append(core.on_frame(frame(10.0), None, None, now_s=10.005)),
+                              daemon=True)
+    worker.start()
+    worker.join(timeout=10.0)
+    assert done, "the frame waited on the stuck build"
+    r = done[0]
+    assert r.obstacle is not None
+    geometry.clear_cache()
+    fresh = Pipeline(load_config(None, {"enhancer.name": "none", "rangefinder.source": "none"}))
+    monkeypatch.undo()
+    assert list(fresh.on_frame(frame(10.0), None, None, now_s=10.005).obstacle["distances"]) == \
+        list(r.obstacle["distances"])
