@@ -572,10 +572,12 @@ def _restamped(inputs, fps: float, t0_s: float = 0.0):
                dataclasses.replace(attitude, t_s=t), t + (now_s - frame.t_s), truth)
 
 
-def _await_table_process(timeout_s: float = 10.0) -> None:
-    """Wait (up to ``timeout_s``) for the geometry's table process that make_pipeline starts: in flight
-    it has been running since start-up, so its own start (0.3 s of a core) is not the path's cost."""
+def _await_table_process(shape: tuple[int, int], timeout_s: float = 10.0) -> None:
+    """Start the geometry's table process for ``shape`` (as make_pipeline does) and wait up to
+    ``timeout_s`` for it: in flight it has been running since start-up, so its own start (0.3 s of a
+    core) is not the path's cost."""
     from . import geometry
+    geometry.start_table_process(shape)
     deadline = time.monotonic() + timeout_s
     while geometry.ahead_state()["where"] == "thread" and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -614,8 +616,7 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
     def path(inputs):
         # Built as the daemon builds it; the laser is the simulated one whose samples the flight carries.
         cfg, times = load_config(None, {"rangefinder.source": "sim", "fusion.fit_hz": 0.0}), []
-        make_pipeline(cfg)
-        _await_table_process()
+        _await_table_process((height, width))
         for _ in range(passes):
             geometry.clear_cache()
             pipe = make_pipeline(cfg)

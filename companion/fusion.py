@@ -762,10 +762,9 @@ class ScaleFusion:
         sig_all = np.maximum(zp_all, 1.0) ** 2
         # Mode of the ratio: ground dominates; obstacles (ratio < mode) and mismatches spread out.
         bins = np.arange(-band, band + 0.005, 0.005)
-        hist, edges = _histogram(lr_all[adm], 1.0 / sig_all[adm], bins), bins
-        hist = np.convolve(hist, np.ones(5) / 5.0, mode="same")
+        hist = np.convolve(_histogram(lr_all[adm], 1.0 / sig_all[adm], bins), np.ones(5) / 5.0, mode="same")
         k = int(np.argmax(hist))
-        l_mode = 0.5 * (edges[k] + edges[k + 1])
+        l_mode = 0.5 * (bins[k] + bins[k + 1])
         scale = math.exp(l_mode)
         # The candidates: the same window around the mode whatever the scale. Centred on 1 it cut the
         # far tail of a camera reading 20 % long (ratios above 1.42 / 1.2 = 1.18) and kept it at 1.0.

@@ -252,7 +252,7 @@ class _Workspace:
         return _Tables(*(np.empty(self.shape, np.float32) for _ in range(3)), nbins)
 
 
-# Two threads, each on half the rows: OpenCV and np.bincount release the GIL (a 640x360 frame: 2.4 ->
+# Two threads, each on half the rows: OpenCV releases the GIL (a 640x360 frame: 2.4 ->
 # 2.0 ms on the 2-core AMD host, whose cores slow each other down; more on dedicated cores). Small
 # images stay on one.
 _PARTS = 2 if (os.cpu_count() or 1) >= 2 else 1

@@ -151,8 +151,9 @@ class Pipeline:
         timings: dict[str, float] = {}
         roll = attitude.roll_rad if attitude is not None else 0.0
         pitch = attitude.pitch_rad if attitude is not None else 0.0
-        # The geometry's per-pixel tables for this attitude (new on most frames in flight) are built on
-        # another thread while the enhancer and the fusion run; the results are the same either way.
+        # The geometry's per-pixel tables for this attitude (new on most frames in flight) are built in the
+        # geometry's table process (or, failing that, on its thread) while the enhancer and the fusion
+        # run; the results are the same either way.
         tables = geometry.prepare_tables_async(frame.intrinsics, frame.mount, roll, pitch,
                                                self.layout_for(frame), self.cfg.obstacle)
         t0 = time.perf_counter()

@@ -734,46 +734,63 @@ def test_tables_built_in_the_table_process_are_those_the_call_builds(size):
         geometry.use_table_process(True)
 
 
-@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
-def test_the_table_process_outlives_a_service_stop_signal_until_its_pipe_closes():
+class _SmallCamera:
+    """A 160x90 camera, its layout and a freshly started table process for it."""
+
+    def __init__(self):
+        self.intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
+        self.mount, self.cfg = Mount(), ObstacleConfig()
+        self.layout = geometry.make_layout("fov", [(self.intr, self.mount)])
+        self.proc = _ready_table_process((90, 160))
+
+    def build_ahead(self, roll: float, intr=None) -> bool:
+        """prepare_tables_async at ``roll`` (this camera or ``intr``), waited for."""
+        intr = intr or self.intr
+        layout = geometry.make_layout("fov", [(intr, self.mount)])
+        return geometry.prepare_tables_async(intr, self.mount, roll, 0.0, layout, self.cfg).result(timeout=30)
+
+    def slot_of(self, roll: float, intr=None):
+        """The cached tables' shared slot (None: built on the thread)."""
+        intr = intr or self.intr
+        layout = geometry.make_layout("fov", [(intr, self.mount)])
+        with geometry._LOCK:
+            return geometry._CACHE[geometry._table_key(intr, self.mount, roll, 0.0, layout, self.cfg)].slot
+
+
+@pytest.fixture
+def small_camera():
+    if geometry._PARTS < 2:
+        pytest.skip("built ahead only with two cores or more")
+    try:
+        yield _SmallCamera()
+    finally:
+        geometry.use_table_process(True)
+
+
+def test_the_table_process_outlives_a_service_stop_signal_until_its_pipe_closes(small_camera):
     """systemd's stop signals the whole group: the worker leaves it to the daemon, which closes its pipe."""
     import signal
-    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
-    mount, cfg = Mount(), ObstacleConfig()
-    layout = geometry.make_layout("fov", [(intr, mount)])
-    proc = _ready_table_process((90, 160))
-    try:
-        os.kill(proc.pid, signal.SIGTERM)
-        time.sleep(0.3)
-        assert proc._proc.poll() is None and not proc.dead
-        assert geometry.prepare_tables_async(intr, mount, 0.07, 0.0, layout, cfg).result(timeout=30) is True
-        with geometry._LOCK:
-            assert geometry._CACHE[geometry._table_key(intr, mount, 0.07, 0.0, layout, cfg)].slot is not None
-        proc.close()
-        assert proc._proc.poll() is not None             # gone once its pipe closed
-    finally:
-        geometry.use_table_process(True)
+    proc = small_camera.proc
+    os.kill(proc.pid, signal.SIGTERM)
+    time.sleep(0.3)
+    assert proc._proc.poll() is None and not proc.dead
+    assert small_camera.build_ahead(0.07) is True
+    assert small_camera.slot_of(0.07) is not None
+    proc.close()
+    assert proc._proc.poll() is not None             # gone once its pipe closed
 
 
-@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
-def test_a_dead_table_process_falls_back_to_the_thread_and_leaves_nothing_behind():
-    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
-    mount, cfg = Mount(), ObstacleConfig()
-    layout = geometry.make_layout("fov", [(intr, mount)])
-    depth = np.full((90, 160), 4.0, np.float32)
-    proc = _ready_table_process((90, 160))
-    path = proc._path
-    assert not os.path.exists(path)                     # unlinked once both sides had it mapped
-    try:
-        proc._proc.kill()
-        proc._reader.join(timeout=10)
-        assert proc.dead
-        fut = geometry.prepare_tables_async(intr, mount, 0.05, 0.0, layout, cfg)
-        assert fut is not None and fut.result(timeout=30) is True      # built on the thread instead
-        d = geometry.obstacle_distances_cm(depth, intr, mount, 0.05, 0.0, layout, cfg)
-        assert 390 <= int(d[36]) <= 400                                # the wall 4 m ahead
-    finally:
-        geometry.use_table_process(True)
+def test_a_dead_table_process_falls_back_to_the_thread_and_leaves_nothing_behind(small_camera):
+    cam, proc = small_camera, small_camera.proc
+    assert not os.path.exists(proc._path)           # unlinked once both sides had it mapped
+    proc._proc.kill()
+    proc._reader.join(timeout=10)
+    assert proc.dead
+    assert cam.build_ahead(0.05) is True            # built on the thread instead
+    assert cam.slot_of(0.05) is None
+    d = geometry.obstacle_distances_cm(np.full((90, 160), 4.0, np.float32), cam.intr, cam.mount, 0.05, 0.0,
+                                       cam.layout, cam.cfg)
+    assert 390 <= int(d[36]) <= 400                 # the wall 4 m ahead
 
 
 @pytest.mark.skipif(not hasattr(os, "fork") or geometry._PARTS < 2, reason="fork, two cores")
@@ -845,25 +862,17 @@ def test_shared_tables_file_falls_back_when_dev_shm_is_not_writable(monkeypatch)
         os.unlink(path)
 
 
-@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
-def test_no_free_slot_or_another_image_size_builds_on_the_thread():
-    intr = Intrinsics(120.0, 120.0, 79.5, 44.5, 160, 90)
+def test_no_free_slot_or_another_image_size_builds_on_the_thread(small_camera):
+    cam, proc = small_camera, small_camera.proc
     big = Intrinsics(264.0, 264.0, 319.5, 179.5, 640, 360)
-    mount, cfg = Mount(), ObstacleConfig()
-    proc = _ready_table_process((90, 160))
+    assert cam.build_ahead(0.03, big) is True           # not the process's image size
+    assert cam.slot_of(0.03, big) is None
+    with proc._lock:
+        taken, proc._free = proc._free, []              # every slot in use
     try:
-        for camera, roll in ((big, 0.03), (intr, 0.04)):
-            layout = geometry.make_layout("fov", [(camera, mount)])
-            if camera is intr:
-                with proc._lock:
-                    taken, proc._free = proc._free, []          # every slot in use
-            try:
-                assert geometry.prepare_tables_async(camera, mount, roll, 0.0, layout, cfg).result(timeout=30) is True
-            finally:
-                if camera is intr:
-                    with proc._lock:
-                        proc._free = taken
-            with geometry._LOCK:
-                assert geometry._CACHE[geometry._table_key(camera, mount, roll, 0.0, layout, cfg)].slot is None
+        assert cam.build_ahead(0.04) is True
     finally:
-        geometry.use_table_process(True)
+        with proc._lock:
+            proc._free = taken
+    assert cam.slot_of(0.04) is None
+    assert cam.build_ahead(0.05) is True and cam.slot_of(0.05) is not None   # and with a slot free again
