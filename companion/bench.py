@@ -10,7 +10,8 @@ full      the real daemon (``daemon.make_pipeline`` + ``Daemon`` + ``MavlinkLink
           HEARTBEAT / DISTANCE_SENSOR rates and largest gaps as the fake autopilot receives them.
 model     the study's depth model (``paper-depth``) at the bench resolution: plain eager fp32 and the
           backend ``companion.enhance.fast`` picks, side by side in this process (alternating calls),
-          speed-up and the largest depth difference in cm.
+          speed-up and the largest depth difference in cm; and the fp32 ceiling: the model's GFLOP, the
+          CPU's measured sgemm peak, hence the largest speed-up a direct fp32 convolution could reach.
 geometry  ``geometry.obstacle_distances_cm`` over every pixel with the attitude unchanged (per-pixel tables
           reused) and with a new attitude every frame (tables rebuilt, as in flight), and, in the same
           run, the common companion script's band loop (``geometry.band_loop_distances_cm``).
@@ -360,6 +361,50 @@ def load_paper_depth(weights_dir: str):
     return model.eval(), f"no paper-depth weights in '{folder}': seeded untrained weights (speed is the same)"
 
 
+def conv_flop(model, height: int, width: int) -> float:
+    """Floating-point operations (2 per multiply-add) of one forward pass of ``model``'s Conv2d layers on
+    an ``height`` x ``width`` input, for networks whose convolutions keep the spatial size (the study's)."""
+    from torch import nn
+    flop = 0.0
+    for m in model.modules():
+        if isinstance(m, nn.Conv2d):
+            if m.stride != (1, 1):
+                raise ValueError("conv_flop: only stride-1, size-keeping convolutions are counted")
+            kh, kw = m.kernel_size
+            flop += 2.0 * m.in_channels * m.out_channels * kh * kw * height * width / m.groups
+    return flop
+
+
+def fp32_peak_gflops(size: int = 1024, budget_s: float = 0.6) -> dict:
+    """This CPU's attainable float32 rate with torch's threads: the best of repeated ``size`` x ``size``
+    matrix products (MKL's sgemm, which runs close to the FMA units' peak). A convolution computed
+    directly cannot run faster, so it bounds what any fp32 backend can gain over eager."""
+    import torch
+    a = torch.randn(size, size)
+    b = torch.randn(size, size)
+    out = torch.empty(size, size)
+    for _ in range(3):
+        torch.mm(a, b, out=out)
+    best, runs, t_end = float("inf"), 0, time.perf_counter() + budget_s
+    while runs < 5 or time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        torch.mm(a, b, out=out)
+        best = min(best, time.perf_counter() - t0)
+        runs += 1
+    return {"gflops": 2.0 * size ** 3 / best / 1e9, "size": size, "runs": runs, "threads": torch.get_num_threads()}
+
+
+def roofline(model, height: int, width: int, eager_ms: float, fast_ms: float) -> dict:
+    """What the CPU's fp32 peak allows: the model's work, the rate eager and the fast backend reach, and
+    the largest speed-up over eager that a direct fp32 convolution could reach even at the peak."""
+    gflop = conv_flop(model, height, width) / 1e9
+    peak = fp32_peak_gflops()
+    floor_ms = gflop / peak["gflops"] * 1e3
+    return {"model_gflop": gflop, "peak_gflops": peak["gflops"], "peak": peak, "floor_ms": floor_ms,
+            "eager_gflops": gflop / eager_ms * 1e3, "fast_gflops": gflop / fast_ms * 1e3,
+            "fast_share_of_peak": floor_ms / fast_ms, "speedup_bound": eager_ms / floor_ms}
+
+
 def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) -> dict:
     """Eager fp32 vs the chosen fast backend for paper-depth, alternating calls in this process."""
     import torch
@@ -416,6 +461,7 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
         ef.append((t2 - t1) * 1e3)
     return {"weights": note, "backend": chosen.name, "selection": chosen.report, "selection_s": select_s,
             "eager": se, "fast": sf, "speedup": se["p50_ms"] / sf["p50_ms"],
+            "roofline": roofline(model, height, width, se["p50_ms"], sf["p50_ms"]),
             "eager_cpu": stats_ms(ce), "fast_cpu": stats_ms(cf), "speedup_cpu_time": float(np.median(ce) / np.median(cf)),
             "max_error_cm": errs[chosen.name], "max_error_cm_by_backend": errs,
             "error_frames": len(frames), "enhance_eager": stats_ms(ee), "enhance_fast": stats_ms(ef),
@@ -654,6 +700,7 @@ def flat_summary(res: dict) -> dict:
         "fps": full.get("fps"), "latency_p50_ms": (full.get("latency") or {}).get("p50_ms"),
         "latency_p99_ms": (full.get("latency") or {}).get("p99_ms"),
         "model_speedup": model.get("speedup"), "model_max_error_cm": model.get("max_error_cm"),
+        "model_speedup_bound_fp32": (model.get("roofline") or {}).get("speedup_bound"),
         "geometry_p50_ms": (geo.get("geometry") or {}).get("p50_ms"),
         "geometry_new_attitude_p50_ms": (geo.get("geometry_new_attitude") or {}).get("p50_ms"),
         "band_loop_p50_ms": (geo.get("band_loop") or {}).get("p50_ms"),
@@ -717,7 +764,15 @@ def table(res: dict) -> str:
                   f"{_f(m['fast_cpu']['p50_ms'])} ms: x{_f(m['speedup_cpu_time'])}; other backends' largest "
                   f"difference: " + ", ".join(f"{k} {v:.3f} cm" for k, v in m["max_error_cm_by_backend"].items()),
                   f"  whole enhance(): eager {_f(m['enhance_eager']['p50_ms'])} ms, {m['backend']} "
-                  f"{_f(m['enhance_fast']['p50_ms'])} ms: x{_f(m['enhance_speedup'])}", ""]
+                  f"{_f(m['enhance_fast']['p50_ms'])} ms: x{_f(m['enhance_speedup'])}"]
+        r = m.get("roofline")
+        if r:
+            lines.append(f"  fp32 ceiling: {_f(r['model_gflop'], '{:.3f}')} GFLOP a frame; this CPU's sgemm peak "
+                         f"{_f(r['peak_gflops'], '{:.1f}')} GFLOP/s ({r['peak']['threads']} threads) -> at least "
+                         f"{_f(r['floor_ms'])} ms for any direct fp32 convolution, so at most x{_f(r['speedup_bound'])} "
+                         f"over eager ({_f(r['eager_gflops'], '{:.1f}')} GFLOP/s); {m['backend']} runs at "
+                         f"{_f(r['fast_gflops'], '{:.1f}')} GFLOP/s, {100 * r['fast_share_of_peak']:.0f} % of that peak")
+        lines.append("")
     g = res.get("geometry")
     if g:
         lines += [f"geometry over {g['pixels']} pixels: {_f(g['geometry']['p50_ms'])} ms median "

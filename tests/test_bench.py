@@ -92,6 +92,7 @@ def test_model_part_compares_against_eager_fp32():
     assert m["speedup"] > 0 and m["backend"] in ("eager", "folded", "mixed")
     assert set(m["max_error_cm_by_backend"]) >= {"eager", "folded"}
     assert m["max_error_cm_by_backend"]["eager"] == 0.0
+    assert 0 < m["roofline"]["fast_share_of_peak"] and m["roofline"]["speedup_bound"] > 0
 
 
 def test_geometry_part_times_both_methods():
@@ -153,3 +154,18 @@ def test_the_fusion_part_times_frames_whose_ground_is_fitted():
            "git_dirty": False, "load_1min_start": 0.1}
     text = bench.table({"env": env, "resolution": "160x90", "fusion": res, "summary": summary})
     assert "at 100 frames/s with fusion.fit_hz = 40" in text and "whole Pipeline.on_frame" in text
+
+
+def test_conv_flop_counts_the_studys_layers():
+    from companion.enhance.models import PaperDepth
+    # 3x3 convs 1->8, 8->16, 16->8, 8->1: 72 + 1152 + 1152 + 72 = 2448 multiply-adds a pixel.
+    assert bench.conv_flop(PaperDepth(), 360, 640) == 2 * 2448 * 360 * 640
+
+
+def test_roofline_bounds_the_speedup_by_the_measured_peak():
+    from companion.enhance.models import PaperDepth
+    r = bench.roofline(PaperDepth(), 90, 160, eager_ms=4.0, fast_ms=2.0)
+    assert r["peak_gflops"] > 0 and r["peak"]["runs"] >= 5
+    assert r["floor_ms"] == pytest.approx(r["model_gflop"] / r["peak_gflops"] * 1e3)
+    assert r["speedup_bound"] == pytest.approx(4.0 / r["floor_ms"])
+    assert r["fast_gflops"] == pytest.approx(2 * r["eager_gflops"])
