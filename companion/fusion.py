@@ -168,12 +168,16 @@ def laser_hit_camera(range_m: float, laser_pos_b: np.ndarray, mount: Mount) -> n
     return body_from_camera(mount).T @ (hit_b - np.array([mount.x_m, mount.y_m, mount.z_m]))
 
 
-def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarray:
+def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2, decide: np.ndarray | None = None) -> np.ndarray:
     """Pixels (of a 2-D strided grid) whose measured depth changes down the image far less than the
     ground's would: walls and the fronts of obstacles standing on the ground. Ground depth falls
     quickly row by row; a vertical surface's hardly does. The test compares d(ln Z)/d(row), which a
     scale error leaves unchanged, so it works before the scale is known. Without it the base of a wall
-    inside the ground window pulled the scale toward the wall's (12 % off at 6 m from a wall, 3 lux)."""
+    inside the ground window pulled the scale toward the wall's (12 % off at 6 m from a wall, 3 lux).
+
+    ``decide``: the cells whose verdict will be read (bool, the grid's shape); the others may come out
+    False where they would not. The fit reads only measured cells, and in the dark bridging the gaps
+    of the unmeasured ones was most of this test's cost."""
     flat = np.zeros(zm.shape, dtype=bool)
     if zm.shape[0] <= 2 * k:
         return flat
@@ -189,6 +193,11 @@ def _too_flat_for_ground(zm: np.ndarray, zp: np.ndarray, k: int = 2) -> np.ndarr
     # 0.86-0.94 with the scale right). Only the gaps: the 3x3 medians everywhere flagged true ground
     # selectively and moved the 3-lux fits by 1-3 % (measured on the 52 fusion flights).
     gap = ~np.isfinite(g_m)
+    if decide is not None:                        # gap i is row i + k's; rows k and -k-1 also decide the edges
+        wanted = decide[k:-k].copy()
+        wanted[0] |= decide[:k].any(axis=0)
+        wanted[-1] |= decide[-k:].any(axis=0)
+        gap &= wanted
     if gap.any():
         need = np.zeros(lm.shape, dtype=bool)     # the rows r - k and r + k of each gap
         need[:-2 * k] |= gap
@@ -674,11 +683,8 @@ class ScaleFusion:
             self._ground_problem = (f"ground barely measured: at most {100 * upper:.1f} % of it has depth "
                                    f"(at least {100 * MIN_GROUND_MEASURED:.0f} %)")
             return None, level
-        # The grid's rays, per sample: only once the ground is measured (in the dark, at stride 1, building
-        # them was a third of a frame that goes no further).
-        xs = np.broadcast_to(col_x, zm2.shape).ravel()
-        ys = np.broadcast_to(row_y, zm2.shape).ravel()
-        flat = _too_flat_for_ground(zm2, zp_level, k=max(1, round(FLATNESS_SPAN_PX / stride)))
+        flat = _too_flat_for_ground(zm2, zp_level, k=max(1, round(FLATNESS_SPAN_PX / stride)),
+                                    decide=np.isfinite(zm2))    # a verdict on a hole is never read
         zm = np.where(flat, np.nan, zm2).ravel()
         plane = level
         # Pass 1 without an offset: on a slope, scale + offset would bend to absorb the tilt
@@ -688,6 +694,13 @@ class ScaleFusion:
             self._ground_problem = (f"ground barely measured: {100 * measured:.1f} % of it has depth "
                                    f"(at least {100 * MIN_GROUND_MEASURED:.0f} %)")
             return None, level
+        # From here on only the grid cells with a measurement take part (every step below drops the
+        # others first, keeping the order): in the dark that is a tenth of the grid, so the fits read
+        # ten times fewer values and give the same numbers bit for bit.
+        cells = np.flatnonzero(np.isfinite(zm))
+        zm, zp_best = zm[cells], zp_best[cells]
+        rows, cols = np.divmod(cells, zm2.shape[1])
+        xs, ys = col_x[0, cols], row_y[rows, 0]            # the rays of those cells
         first = self._fit_scale(zm, zp_best, allow_offset=False)
         if first is None:
             return None, level

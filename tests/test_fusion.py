@@ -861,3 +861,23 @@ def test_nanmedian3x3_is_numpys_nanmedian_of_each_neighbourhood():
         want = np.nanmedian(block) if np.isfinite(block).any() else np.nan
         assert got[v, u] == want or (np.isnan(got[v, u]) and np.isnan(want)), (v, u)
     assert np.isnan(got[~where]).all()
+
+
+@pytest.mark.parametrize("hole_frac,k", [(0.05, 2), (0.5, 1), (0.9, 3), (0.97, 2)])
+def test_flatness_verdicts_asked_for_are_those_of_the_whole_test(hole_frac, k):
+    """The fit asks the flatness test only about measured cells; their verdicts (the edge rows', which
+    copy rows k and -k-1, included) are exactly those of the test run on every cell."""
+    from companion.fusion import _too_flat_for_ground
+    rng = np.random.default_rng(int(100 * hole_frac) + k)
+    rows, cols = 48, 70
+    zp = np.repeat(np.linspace(9.0, 1.5, rows)[:, None], cols, axis=1)
+    zm = zp * np.exp(0.02 * rng.standard_normal(zp.shape))
+    zm[:20, 10:40] = 4.0 * (1.0 + 0.01 * rng.standard_normal((20, 30)))    # a wall standing on the ground
+    zm[rng.random(zm.shape) < hole_frac] = np.nan
+    zm[rng.random(zm.shape) < 0.01] = np.inf
+    decide = np.isfinite(zm)
+    whole = _too_flat_for_ground(zm, zp, k=k)
+    asked = _too_flat_for_ground(zm, zp, k=k, decide=decide)
+    assert np.array_equal(asked[decide], whole[decide])
+    assert not asked[~decide & ~whole].any()              # the rest can only lose verdicts, never gain one
+    assert whole[decide].any() and not whole[decide].all()   # the case has walls and ground
