@@ -396,7 +396,11 @@ def fp32_peak_gflops(size: int = 1024, budget_s: float = 0.6) -> dict:
 
 def roofline(model, height: int, width: int, eager_ms: float, fast_ms: float) -> dict:
     """What the CPU's fp32 peak allows: the model's work, the rate eager and the fast backend reach, and
-    the largest speed-up over eager that a direct fp32 convolution could reach even at the peak."""
+    the largest speed-up over eager that a direct fp32 convolution could reach even at the peak.
+
+    The peak is a best case (the fastest of many products), so the times given should be best cases
+    too (each one's fastest call): on a host whose speed varies, a median taken in a slow spell against
+    a peak caught in a fast one would overstate the bound."""
     gflop = conv_flop(model, height, width) / 1e9
     peak = fp32_peak_gflops()
     floor_ms = gflop / peak["gflops"] * 1e3
@@ -461,7 +465,7 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
         ef.append((t2 - t1) * 1e3)
     return {"weights": note, "backend": chosen.name, "selection": chosen.report, "selection_s": select_s,
             "eager": se, "fast": sf, "speedup": se["p50_ms"] / sf["p50_ms"],
-            "roofline": roofline(model, height, width, se["p50_ms"], sf["p50_ms"]),
+            "roofline": roofline(model, height, width, se["min_ms"], sf["min_ms"]),
             "eager_cpu": stats_ms(ce), "fast_cpu": stats_ms(cf), "speedup_cpu_time": float(np.median(ce) / np.median(cf)),
             "max_error_cm": errs[chosen.name], "max_error_cm_by_backend": errs,
             "error_frames": len(frames), "enhance_eager": stats_ms(ee), "enhance_fast": stats_ms(ef),
@@ -770,8 +774,9 @@ def table(res: dict) -> str:
             lines.append(f"  fp32 ceiling: {_f(r['model_gflop'], '{:.3f}')} GFLOP a frame; this CPU's sgemm peak "
                          f"{_f(r['peak_gflops'], '{:.1f}')} GFLOP/s ({r['peak']['threads']} threads) -> at least "
                          f"{_f(r['floor_ms'])} ms for any direct fp32 convolution, so at most x{_f(r['speedup_bound'])} "
-                         f"over eager ({_f(r['eager_gflops'], '{:.1f}')} GFLOP/s); {m['backend']} runs at "
-                         f"{_f(r['fast_gflops'], '{:.1f}')} GFLOP/s, {100 * r['fast_share_of_peak']:.0f} % of that peak")
+                         f"over eager's fastest call ({_f(r['eager_gflops'], '{:.1f}')} GFLOP/s); {m['backend']}'s "
+                         f"fastest runs at {_f(r['fast_gflops'], '{:.1f}')} GFLOP/s, "
+                         f"{100 * r['fast_share_of_peak']:.0f} % of that peak")
         lines.append("")
     g = res.get("geometry")
     if g:
