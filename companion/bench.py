@@ -61,6 +61,31 @@ def environment() -> dict:
             "allocator": allocator_state()}
 
 
+def host_speed(repeats: int = 7) -> dict:
+    """A fixed workload timed, fastest and median of ``repeats``: 20 numpy passes over a 640x360 float32
+    image (memory and vector units) and 100,000 turns of a Python loop (the interpreter). Taken at the
+    start and at the end of a run, it shows what the load average cannot on a shared virtual machine:
+    a host whose cores were slower for a while (on the AMD EPYC the same code ran up to 2x slower at
+    load 0.4). Compare it between runs; within a run a large change means the figures straddle one."""
+    a = np.random.default_rng(0).random((360, 640), dtype=np.float32)
+    b = np.empty_like(a)
+    vec, py = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            np.multiply(a, 1.0001, out=b)
+            np.sqrt(b, out=b)
+        t1 = time.perf_counter()
+        acc = 0
+        for i in range(100_000):
+            acc += i
+        t2 = time.perf_counter()
+        vec.append((t1 - t0) * 1e3)
+        py.append((t2 - t1) * 1e3)
+    return {"numpy_ms": {"min": min(vec), "p50": float(np.median(vec))},
+            "python_ms": {"min": min(py), "p50": float(np.median(py))}}
+
+
 def rss_mb() -> float:
     """Resident set size of this process in MiB (Linux /proc; NaN elsewhere)."""
     try:
@@ -733,7 +758,17 @@ def table(res: dict) -> str:
     lines = [f"companion bench  {res['resolution']}  CPU {env['cpu']} ({env['cores']} cores, torch threads "
              f"{env['torch_threads']}, bf16 hardware {env['bf16_hardware']})  commit {env['git_commit']}"
              f"{' (dirty)' if env['git_dirty'] else ''}  load {env['load_1min_start']} -> {env.get('load_1min_end')}",
-             f"allocator: {env.get('allocator')}", ""]
+             f"allocator: {env.get('allocator')}"]
+    hs0, hs1 = env.get("host_speed_start"), env.get("host_speed_end")
+    if hs0 and hs1:
+        lines.append(f"host speed (fixed workload, median ms; lower is faster): numpy {hs0['numpy_ms']['p50']:.2f} -> "
+                     f"{hs1['numpy_ms']['p50']:.2f}, python {hs0['python_ms']['p50']:.2f} -> {hs1['python_ms']['p50']:.2f}")
+        slow = max(hs1[k]["p50"] / hs0[k]["p50"] for k in ("numpy_ms", "python_ms"))
+        fast = min(hs1[k]["p50"] / hs0[k]["p50"] for k in ("numpy_ms", "python_ms"))
+        if slow > 1.25 or fast < 0.8:
+            lines.append("WARNING: the host's own speed changed by more than 25 % during the run (the fixed "
+                         "workload above): its figures straddle a faster and a slower spell")
+    lines.append("")
     load = env["load_1min_start"]      # before the bench itself loads the CPU
     if env["cores"] and load > env["cores"] / 2:
         lines += [f"WARNING: load average {load:.1f} on {env['cores']} cores before the bench started: other "
@@ -835,6 +870,7 @@ def run_bench(resolution: str = "640x360", duration_s: float = 20.0, warmup_s: f
     width, height = RESOLUTIONS[resolution]
     res: dict = {"resolution": resolution, "env": environment(), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ",
                                                                                            time.gmtime())}
+    res["env"]["host_speed_start"] = host_speed()
     if "full" in parts:
         name, note = resolve_enhancer(enhancer, weights_dir)
         res["full"] = bench_full(width, height, duration_s, warmup_s, name, weights_dir, fps, progress)
@@ -849,6 +885,7 @@ def run_bench(resolution: str = "640x360", duration_s: float = 20.0, warmup_s: f
     if "fusion" in parts:
         res["fusion"] = bench_fusion(width, height)
     res["env"]["load_1min_end"] = round(os.getloadavg()[0], 2)
+    res["env"]["host_speed_end"] = host_speed()
     res["summary"] = flat_summary(res)
     return res
 

@@ -82,6 +82,7 @@ def test_full_path_run_with_the_real_daemon(tmp_path):
     assert not full["errors"]
     assert np.isfinite(res["rss_growth_mb"])
     assert res["env"]["git_commit"]
+    assert res["env"]["host_speed_start"]["numpy_ms"]["p50"] > 0 and res["env"]["host_speed_end"]["python_ms"]["p50"] > 0
     assert full["tables_ahead"]["where"] in ("process", "thread", "none")   # says where the tables were built
 
 
@@ -169,3 +170,14 @@ def test_roofline_bounds_the_speedup_by_the_measured_peak():
     assert r["floor_ms"] == pytest.approx(r["model_gflop"] / r["peak_gflops"] * 1e3)
     assert r["speedup_bound"] == pytest.approx(4.0 / r["floor_ms"])
     assert r["fast_gflops"] == pytest.approx(2 * r["eager_gflops"])
+
+
+def test_host_speed_is_recorded_and_a_change_during_the_run_is_flagged():
+    hs = bench.host_speed(repeats=3)
+    assert 0 < hs["numpy_ms"]["min"] <= hs["numpy_ms"]["p50"] and 0 < hs["python_ms"]["min"] <= hs["python_ms"]["p50"]
+    env = {"cpu": "x", "cores": 2, "torch_threads": 2, "bf16_hardware": False, "git_commit": "abc",
+           "git_dirty": False, "load_1min_start": 0.1, "host_speed_start": hs}
+    steady = bench.table({"env": {**env, "host_speed_end": hs}, "resolution": "160x90", "summary": {}})
+    assert "host speed" in steady and "straddle" not in steady
+    slower = {k: {"min": 2 * v["min"], "p50": 2 * v["p50"]} for k, v in hs.items()}
+    assert "straddle" in bench.table({"env": {**env, "host_speed_end": slower}, "resolution": "160x90", "summary": {}})
