@@ -129,6 +129,9 @@ class EnhancerConfig:
     backend: str = setting("auto", "learned-model inference: auto = the fastest that matches fp32 within 1 cm "
                                    "(measured at start-up); eager, folded or mixed to force one "
                                    "(docs/performance.md)", choices=("auto", "eager", "folded", "mixed"))
+    guard: bool = setting(True, "the enhanced depth's obstacle distances may only bring nearer a sector the "
+                                "camera's own depth observes; a sector it does not observe stays unknown "
+                                "(docs/models.md, 'The sector guard')")
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,8 @@ Metrics (all pooled over pixels / sectors of every frame):
   ground-truth pixels with a finite enhanced depth) and pixels (ground-truth pixels); a band with no
   ground truth has pixels 0 and nulls, a band with nothing covered has null errors;
 - sectors: the 72 OBSTACLE_DISTANCE values (companion.geometry, level camera, default
-  ObstacleConfig) from the enhanced depth against those from the true depth: mean |error| (cm) where
+  ObstacleConfig) from the enhanced depth, guarded by the input depth's as the daemon does
+  (geometry.guard_distances, ``enhancer.guard``), against those from the true depth: mean |error| (cm) where
   both see an obstacle; *dangerous* = truth has an obstacle and the output says free, or farther than
   truth by more than max(10 %, 30 cm); *false obstacle* = output has an obstacle where truth is free or
   nearer by more than the same margin; *unknown* = truth has an obstacle, the output has no data;
@@ -264,6 +265,7 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
     from tqdm import tqdm
     from .config import EnhancerConfig
     from .enhance import make_enhancer
+    from .geometry import guard_distances
     cfg = cfg or EnhancerConfig()
     enhancers = [make_enhancer(n, cfg) for n in names]
     scores = [Scores(n) for n in names]
@@ -276,6 +278,7 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
                 e.reset()
             for j, sample in enumerate(seq):
                 true_cm, max_cm = _sectors(sample.gt_depth_m, sample.frame.intrinsics, layouts)
+                camera_cm = _sectors(sample.frame.depth_m, sample.frame.intrinsics, layouts)[0] if cfg.guard else None
                 outs = []
                 for e, sc in zip(enhancers, scores):
                     t0 = time.perf_counter()
@@ -285,6 +288,8 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
                     band_metrics(out.depth_m, sample.gt_depth_m, sc.bands)
                     sc.by_depth.add(out.depth_m, sample.gt_depth_m)
                     pred_cm, _ = _sectors(out.depth_m, sample.frame.intrinsics, layouts)
+                    if camera_cm is not None:       # what the daemon sends: enhancer.guard (docs/models.md)
+                        pred_cm = guard_distances(pred_cm, camera_cm)
                     sc.sectors.add(pred_cm, true_cm, max_cm)
                     outs.append(out.depth_m)
                 if j == len(seq) - 1 and plots is not None:
@@ -303,6 +308,7 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
     results = [s.result() for s in scores]
     for r, s in zip(results, scores):
         r["light_lux"] = light_lux
+        r["sector_guard"] = bool(cfg.guard)
         r["data"] = specs
         r["split"] = split
         r["by_depth"] = {"bins_m": ERR_BINS_M.tolist(),
@@ -449,6 +455,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--weights-dir", default="", help="folder with manifest.json and weights (default models/)")
+    p.add_argument("--no-guard", action="store_true",
+                   help="score each enhancer's own sector distances, without the sector guard the daemon "
+                        "applies (enhancer.guard)")
     p.add_argument("--json", default=None, metavar="OUT")
     p.add_argument("--plots", default=None, metavar="DIR")
     p.add_argument("--from-json", default=None, metavar="FILE",
@@ -472,7 +481,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
     if args.light < 0 or not math.isfinite(args.light):
         raise ConfigError(f"--light {args.light}: must be a finite number of lux >= 0")
-    cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir)
+    cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir, guard=not args.no_guard)
     if args.from_json:
         try:
             blob = json.loads(Path(args.from_json).read_text())
@@ -533,7 +542,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_args(args) -> dict:
     return {k: getattr(args, k) for k in ("light", "seed", "frames", "split", "screen_frames", "sim_views",
-                                          "weights_dir")}
+                                          "weights_dir", "no_guard")}
 
 
 def _command() -> str:
@@ -579,6 +588,7 @@ def results_markdown(args, sections, cmd: str = "") -> str:
     from .config import EnhancerConfig
     from .enhance import default_name
     default = default_name(EnhancerConfig(weights_dir=args.weights_dir))
+    guarded = all(r.get("sector_guard") for _spec, results in sections for r in results)
     out = ["# Results: depth enhancers under simulated low light", "",
            f"Generated by `{cmd}`; rerun it to refresh (or rewrite this file from docs/results.json with "
            "`companion eval --from-json docs/results.json --markdown docs/results.md`). Do not edit by "
@@ -597,7 +607,13 @@ def results_markdown(args, sections, cmd: str = "") -> str:
            "output; sector columns: the 72 OBSTACLE_DISTANCE values vs those from true depth "
            "(dangerous = free or farther than truth by > max(10 %, 30 cm) where truth has an obstacle; "
            "unknown = no data where truth has an obstacle); screen err = mean over distances of the study's "
-           f"screen protocol ({args.screen_frames} frames per distance)", ""]
+           f"screen protocol ({args.screen_frames} frames per distance)",
+           "- sectors as the daemon sends them: each enhancer's guarded by those of its input depth "
+           "(`enhancer.guard`: a sector the input does not observe stays unknown, an observed one may only "
+           "come nearer; docs/models.md)" if guarded else
+           "- sectors of each enhancer's own depth, WITHOUT the sector guard the daemon applies (`--no-guard`, "
+           "or results from before the guard)",
+           ""]
     for spec, results in sections:
         out += markdown_table(f"{spec} (split {args.split})" if not spec.startswith("sim:") else spec, results)
     if sections and sections[0][1] and sections[0][1][0]["screen"]:

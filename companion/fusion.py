@@ -454,6 +454,28 @@ class FusionResult:
     reason: str = ""
     raw_scale: float | None = None      # this frame's own estimate, before smoothing (None: none)
     ground_px: int = 0                  # inliers of this frame's fit
+    nearer_only: bool = False           # the correction was applied only where it brings depth nearer
+
+    def corrected(self, depth_m: np.ndarray) -> np.ndarray:
+        """Another depth image of the same frame (the camera's own, before the enhancer) corrected as
+        this result's was; the image itself when nothing was applied."""
+        if self.scale == 1.0 and self.offset_m == 0.0:
+            return depth_m
+        return correct_depth(depth_m, self.scale, self.offset_m, self.nearer_only)
+
+
+def correct_depth(depth_m: np.ndarray, scale: float, offset_m: float, nearer_only: bool = False) -> np.ndarray:
+    """(Z - offset) / scale, a new float32 array: inf stays inf, NaN stays NaN, a value at or below the
+    offset becomes -inf (closer than measurable); with ``nearer_only`` never farther than Z."""
+    depth = np.asarray(depth_m, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        out = np.subtract(depth, np.float32(offset_m))
+        np.divide(out, np.float32(scale), out=out)
+        if nearer_only:
+            np.minimum(out, depth, out=out)           # NaN stays NaN
+        np.copyto(out, depth, where=np.isinf(depth))
+        np.copyto(out, np.float32(-np.inf), where=out <= 0)   # below the offset: closer than measurable
+    return out
 
 
 @dataclass
@@ -515,9 +537,11 @@ class ScaleFusion:
         self._fit_t_s: float | None = None            # capture time of the last ground fit attempted
         self._fit_outcome: tuple[str, str] = ("unfused", "no estimate")   # (state, reason) it gave
         self._ground_n_level = LEVEL_DOWN                 # the ground normal it used (levelled frame)
+        self._last_ground: tuple = (None, None)           # (predicted ground, estimate) of the last frame
 
     def reset(self) -> None:
         self._est, self._last_t_s = None, None
+        self._last_ground = (None, None)
         self._scatter2 = FRAME_FLOOR ** 2
         self._too_noisy = False
         self._ranges.clear()
@@ -533,6 +557,7 @@ class ScaleFusion:
         if (intr.width, intr.height) != (w, h):
             intr = intr.scaled(w, h)
         no_ground = np.zeros((h, w), dtype=bool)
+        self._last_ground = (None, None)
         if not self.cfg.enabled:
             return self._finish(frame, None, "unfused", "fusion disabled", no_ground, None, 0)
 
@@ -614,7 +639,16 @@ class ScaleFusion:
         mask = no_ground
         if z_pred_full is not None:
             mask = self._ground_mask(depth, z_pred_full, est)
+        self._last_ground = (z_pred_full, est)
         return self._finish(frame, est, state, reason, mask, raw, inliers, nearer_only)
+
+    def ground_mask_for(self, depth_m: np.ndarray) -> np.ndarray:
+        """The last frame's ground mask for another depth image of that frame (the camera's own, before
+        the enhancer): the same predicted ground and correction, tested against these depths."""
+        z_pred, est = self._last_ground
+        if z_pred is None or z_pred.shape != np.shape(depth_m):
+            return np.zeros(np.shape(depth_m), dtype=bool)
+        return self._ground_mask(np.asarray(depth_m, dtype=np.float32), z_pred, est)
 
     def _between_fits(self, t_s: float) -> bool:
         """True when this frame comes too soon after the last ground fit for ``fusion.fit_hz``. The
@@ -971,18 +1005,10 @@ class ScaleFusion:
         raw_scale = raw.scale if raw is not None else None
         if est is None:
             return FusionResult(frame, 1.0, 0.0, state, mask, 0.0, reason, raw_scale, inliers)
-        depth = np.asarray(frame.depth_m, dtype=np.float32)
-        with np.errstate(invalid="ignore"):
-            # inf stays inf, NaN stays NaN; finite values are corrected.
-            out = np.subtract(depth, np.float32(est.offset_m))
-            np.divide(out, np.float32(est.scale), out=out)
-            if nearer_only:
-                np.minimum(out, depth, out=out)           # NaN stays NaN
-            np.copyto(out, depth, where=np.isinf(depth))
-            np.copyto(out, np.float32(-np.inf), where=out <= 0)   # below the offset: closer than measurable
+        out = correct_depth(frame.depth_m, est.scale, est.offset_m, nearer_only)
         return FusionResult(frame.with_depth(out), est.scale, float(est.confidence), state, mask,
-                            est.offset_m, reason, raw_scale, inliers)
+                            est.offset_m, reason, raw_scale, inliers, nearer_only)
 
 
-__all__ = ["ScaleFusion", "FusionResult", "STATES", "body_from_camera", "level_from_body",
+__all__ = ["ScaleFusion", "FusionResult", "STATES", "correct_depth", "body_from_camera", "level_from_body",
            "ground_plane_camera", "predicted_ground_depth", "laser_hit_camera"]

@@ -67,7 +67,7 @@ log = logging.getLogger("companion.geometry")
 
 __all__ = [
     "UNKNOWN_CM", "SectorLayout", "make_layout", "resolve_layout_kind", "obstacle_distances_cm",
-    "merge_distances", "camera_span_deg", "band_loop_distances_cm", "band_loop_layout",
+    "merge_distances", "guard_distances", "camera_span_deg", "band_loop_distances_cm", "band_loop_layout",
     "clear_cache", "prepare_tables", "prepare_tables_async", "use_table_process", "start_table_process",
     "ahead_state",
 ]
@@ -821,6 +821,21 @@ def merge_distances(arrays: list[np.ndarray], cfg: ObstacleConfig) -> np.ndarray
         raise ValueError(f"merge_distances: value {int(bad)} is not a contract value "
                          f"([{cfg.min_distance_cm}, {cfg.max_distance_cm}], max + 1 or 65535)")
     return stack.min(axis=0).astype(np.uint16)
+
+
+def guard_distances(enhanced_cm: np.ndarray, camera_cm: np.ndarray) -> np.ndarray:
+    """What an enhancer's distances may tell the autopilot, given the camera's own (uint16[72] each,
+    the same frame, layout and correction): an element the camera's depth does not observe stays
+    unobserved, and an observed one may only come nearer. An enhancer fills and smooths where it has no
+    measurement; a filled surface can make a sector look observed, or farther than the obstacle the
+    camera missed, which is the error that flies a vehicle into a wall (on PX4 an unobserved sector
+    blocks motion; an observed one allows it up to its distance). Nearer readings pass: an obstacle the
+    enhancer found in a sector the camera sees. With the contract's values that is the element-wise
+    minimum, except where the camera's element is 65535."""
+    enhanced, camera = np.asarray(enhanced_cm), np.asarray(camera_cm)
+    if enhanced.shape != (COUNT,) or camera.shape != (COUNT,):
+        raise ValueError(f"guard_distances: arrays must be [{COUNT}], got {enhanced.shape} and {camera.shape}")
+    return np.where(camera == UNKNOWN_CM, UNKNOWN_CM, np.minimum(enhanced, camera)).astype(np.uint16)
 
 
 # --- the method we do NOT use ------------------------------------------------------------

@@ -8,7 +8,10 @@ messages for the same inputs.
 Stages, each in its own module:
     enhance  (companion.enhance)   depth in -> better depth + confidence
     fuse     (companion.fusion)    laser-corrected depth scale, ground mask
-    geometry (companion.geometry)  72 sector distances, exact per-pixel geometry
+    geometry (companion.geometry)  72 sector distances, exact per-pixel geometry; with an
+                                   enhancer, guarded by the camera's own depth's distances
+                                   (geometry.guard_distances: unobserved stays unknown, observed
+                                   only comes nearer)
     messages (companion.messages)  pymavlink kwargs, contract values
 
 Staleness (see docs/architecture.md): when the newest depth is older than
@@ -97,6 +100,9 @@ class Pipeline:
         self.cfg = cfg
         self.enhancer = enhancer
         self.fusion = fusion
+        # enhancer.guard: sectors from the enhanced depth only ever lower what the camera's own observe.
+        self._guarded = (enhancer is not None and getattr(enhancer, "name", None) != "none"
+                         and cfg.enhancer.guard)
         self._autopilot: str | None = None
         self._layout_cache: dict = {}
         self._last_frame_t_s: float | None = None
@@ -158,12 +164,13 @@ class Pipeline:
                                                self.layout_for(frame), self.cfg.obstacle)
         t0 = time.perf_counter()
 
+        camera_frame = frame
         if self.enhancer is not None:
             frame = self.enhancer.enhance(frame)
         t1 = time.perf_counter()
         timings["enhance"] = (t1 - t0) * 1e3
 
-        exclude = None
+        exclude, fused = None, None
         fusion_state, scale, acquiring = "off", 1.0, False
         if self.fusion is not None:
             fused = self.fusion.update(frame, range_sample, attitude, now_s)
@@ -182,6 +189,9 @@ class Pipeline:
         distances = geometry.obstacle_distances_cm(frame.depth_m, frame.intrinsics, frame.mount,
                                                    roll, pitch, layout, self.cfg.obstacle,
                                                    exclude_mask=exclude)
+        if self._guarded:
+            distances = geometry.guard_distances(distances, self._camera_distances(camera_frame, fused, roll, pitch,
+                                                                                   layout))
         t3 = time.perf_counter()
         timings["geometry"] = (t3 - t2) * 1e3
         # Fresh only once the frame made it through every stage: a stage that raises on
@@ -199,6 +209,16 @@ class Pipeline:
             self._stale_announced = False
         timings["encode"] = (time.perf_counter() - t3) * 1e3
         return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings, acquiring)
+
+    def _camera_distances(self, camera_frame: DepthFrame, fused, roll: float, pitch: float, layout) -> np.ndarray:
+        """The distances of the camera's own depth, corrected and with its ground taken out as the enhanced
+        depth's were (the same frame, attitude and tables): what the sector guard compares against."""
+        depth, exclude = camera_frame.depth_m, None
+        if fused is not None:
+            depth = fused.corrected(depth)
+            exclude = self.fusion.ground_mask_for(camera_frame.depth_m)
+        return geometry.obstacle_distances_cm(depth, camera_frame.intrinsics, camera_frame.mount, roll, pitch,
+                                              layout, self.cfg.obstacle, exclude_mask=exclude)
 
     def _take_send_token(self, now_s: float) -> bool:
         """Rate cap at obstacle.rate_cap_hz. A bucket two tokens deep absorbs camera jitter

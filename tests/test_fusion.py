@@ -881,3 +881,22 @@ def test_flatness_verdicts_asked_for_are_those_of_the_whole_test(hole_frac, k):
     assert np.array_equal(asked[decide], whole[decide])
     assert not asked[~decide & ~whole].any()              # the rest can only lose verdicts, never gain one
     assert whole[decide].any() and not whole[decide].all()   # the case has walls and ground
+
+
+def test_another_depth_of_the_frame_is_corrected_and_masked_as_the_frame_was():
+    """What the sector guard uses: the camera's own depth corrected by the frame's result and tested
+    against the frame's predicted ground; given the frame's own depth, both equal the result's."""
+    from sitl.measure import fusion_inputs
+    f = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
+    seen = False
+    for frame_, sample, att, now_s, _t in fusion_inputs(1.10, 0.0, 300.0, 8, 15.0, "640x360", seed=0):
+        res = f.update(frame_, sample, att, now_s)
+        assert np.array_equal(f.ground_mask_for(frame_.depth_m), res.ground_mask)
+        assert np.array_equal(res.corrected(frame_.depth_m), res.frame.depth_m, equal_nan=True)
+        if res.scale != 1.0 and res.ground_mask.any():
+            seen = True
+            other = frame_.depth_m * np.float32(0.5)             # another image of the same frame
+            assert not np.array_equal(f.ground_mask_for(other), res.ground_mask)
+    assert seen
+    f.reset()
+    assert not f.ground_mask_for(np.ones((360, 640), np.float32)).any()   # nothing predicted: no ground

@@ -876,3 +876,20 @@ def test_no_free_slot_or_another_image_size_builds_on_the_thread(small_camera):
             proc._free = taken
     assert cam.slot_of(0.04) is None
     assert cam.build_ahead(0.05) is True and cam.slot_of(0.05) is not None   # and with a slot free again
+
+
+def test_guard_keeps_unobserved_unknown_and_observed_never_farther():
+    from companion.geometry import guard_distances
+    cfg = ObstacleConfig()
+    free, unk = cfg.max_distance_cm + 1, 65535
+    camera = np.full(72, unk, np.uint16)
+    enhanced = np.full(72, unk, np.uint16)
+    camera[0:6] = [300, 300, 300, free, free, 500]
+    enhanced[0:6] = [200, 400, free, 250, unk, unk]
+    enhanced[10] = 150                                   # an obstacle the camera does not observe at all
+    out = guard_distances(enhanced, camera)
+    assert out.dtype == np.uint16
+    assert list(out[0:6]) == [200, 300, 300, 250, free, 500]
+    assert out[10] == unk and (out[6:] == unk).all()
+    with pytest.raises(ValueError, match="72"):
+        guard_distances(enhanced[:10], camera)

@@ -1,5 +1,7 @@
 """The pure core: time passed in, no I/O."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -145,3 +147,84 @@ def test_a_build_ahead_that_never_comes_back_costs_at_most_the_wait(core, monkey
     monkeypatch.undo()
     assert list(fresh.on_frame(frame(10.0), None, None, now_s=10.005).obstacle["distances"]) == \
         list(r.obstacle["distances"])
+
+
+class _Painter:
+    """An enhancer that returns a fixed depth image: what any enhancer may do, fill and move readings."""
+
+    name = "painter"
+
+    def __init__(self, depth_m):
+        self.depth_m = depth_m
+
+    def enhance(self, f):
+        return f.with_depth(self.depth_m)
+
+    def reset(self):
+        pass
+
+
+def _guard_scene():
+    h, w = ZED_640x360.height, ZED_640x360.width
+    camera = np.full((h, w), np.nan, np.float32)
+    camera[150:210, 100:200] = 4.0          # an obstacle the camera measured
+    camera[150:210, 400:460] = 6.0          # another one
+    enhanced = camera.copy()
+    enhanced[150:210, 250:350] = 3.0        # a surface filled where the camera measured nothing
+    enhanced[150:210, 100:200] = 5.0        # the first obstacle read farther
+    enhanced[150:210, 420:440] = 2.0        # something nearer inside the second
+    return camera, enhanced
+
+
+@pytest.mark.parametrize("guard", [True, False])
+def test_an_enhancer_may_only_bring_nearer_what_the_camera_observes(guard):
+    from companion import geometry
+    camera, enhanced = _guard_scene()
+    cfg = load_config(None, {"enhancer.name": "none", "rangefinder.source": "none", "enhancer.guard": guard})
+    core = Pipeline(cfg, enhancer=_Painter(enhanced))
+    f = frame(10.0, depth=camera)
+    layout = core.layout_for(f)
+    own = geometry.obstacle_distances_cm(camera, ZED_640x360, f.mount, 0.0, 0.0, layout, cfg.obstacle).astype(int)
+    enh = geometry.obstacle_distances_cm(enhanced, ZED_640x360, f.mount, 0.0, 0.0, layout, cfg.obstacle).astype(int)
+    sent = core.on_frame(f, None, None, now_s=10.005).distances_cm.astype(int)
+    filled = (own == UINT16_MAX) & (enh != UINT16_MAX)
+    farther = (own != UINT16_MAX) & (enh > own)
+    nearer = (own != UINT16_MAX) & (enh < own)
+    assert filled.any() and farther.any() and nearer.any()       # the scene has all three cases
+    if not guard:
+        assert list(sent) == list(enh)
+        return
+    assert (sent[filled] == UINT16_MAX).all()                     # unobserved by the camera: stays unknown
+    assert (sent[farther] == own[farther]).all()                  # observed: never farther than the camera's
+    assert (sent[nearer] == enh[nearer]).all()                    # a nearer obstacle passes
+    assert list(sent) == list(geometry.guard_distances(enh, own))
+
+
+def test_the_guard_compares_against_the_camera_depth_corrected_and_without_its_ground():
+    """With the laser fusion on, the camera's own distances are taken from its depth corrected by the same
+    scale and with its own ground mask: an enhancer that changes nothing then sends exactly what the camera
+    alone sends, frame by frame, where a guard against the uncorrected depth would not (this camera reads
+    15 % short, so its raw readings are nearer than the corrected ones)."""
+    from companion import geometry
+    from companion.daemon import make_pipeline
+    from sitl.measure import fusion_inputs
+    cfg = load_config(None, {"enhancer.name": "none", "rangefinder.source": "sim"})
+    alone = make_pipeline(cfg)
+    painted = make_pipeline(cfg)
+    painted.enhancer, painted._guarded = _Painter(None), True
+    naive_differs = corrected_any = False
+    for fr, sample, att, now_s, _t in fusion_inputs(0.85, 0.0, 300.0, 24, 15.0, "640x360", seed=0):
+        # The flight starts at t = 0, which the core refuses as a broken clock: one second later.
+        fr, att, now_s = replace(fr, t_s=fr.t_s + 1.0), replace(att, t_s=att.t_s + 1.0), now_s + 1.0
+        sample = replace(sample, t_s=sample.t_s + 1.0) if sample is not None else None
+        painted.enhancer.depth_m = fr.depth_m.copy()
+        ra = alone.on_frame(fr, att, sample, now_s)
+        rb = painted.on_frame(fr, att, sample, now_s)
+        assert list(ra.distances_cm) == list(rb.distances_cm)
+        if ra.scale != 1.0:
+            corrected_any = True
+            layout = alone.layout_for(fr)
+            raw_cm = geometry.obstacle_distances_cm(fr.depth_m, fr.intrinsics, fr.mount, att.roll_rad, att.pitch_rad,
+                                                    layout, cfg.obstacle)
+            naive_differs |= list(geometry.guard_distances(ra.distances_cm, raw_cm)) != list(ra.distances_cm)
+    assert corrected_any and naive_differs
