@@ -102,3 +102,26 @@ def test_eval_command_writes_the_json_schema(tmp_path):
 def test_eval_refuses_a_folder_without_scenes(tmp_path, capsys):
     assert main(["eval", "--model", "none", "--data", str(tmp_path), "--screen-frames", "0"]) == 2
     assert "no Middlebury 2014 scenes" in capsys.readouterr().err
+
+
+def test_eval_scores_the_sectors_as_the_daemon_sends_them(tmp_path):
+    """Guarded (the default, as the daemon sends them) an enhancer's sectors are unknown exactly where the
+    raw depth's are, and never more dangerous; --no-guard scores the enhancer's own."""
+    (tmp_path / "mb").mkdir()
+    (tmp_path / "mb" / "Adirondack").symlink_to(MB / "Adirondack", target_is_directory=True)   # a train scene
+    runs = {}
+    for flag in ([], ["--no-guard"]):
+        out = tmp_path / f"r{len(flag)}.json"
+        rc = main(["eval", "--model", "none,fill-guided", "--data", str(tmp_path / "mb"), "--light", "3",
+                   "--frames", "1", "--screen-frames", "0", "--json", str(out), *flag])
+        assert rc == 0
+        (_spec, results), = json.loads(out.read_text())["sections"]
+        runs[bool(flag)] = {r["model"]: r for r in results}
+    raw, guarded, own = runs[False]["none"], runs[False]["fill-guided"], runs[True]["fill-guided"]
+    assert guarded["sector_guard"] is True and own["sector_guard"] is False
+    assert guarded["sectors"]["unknown_rate"] == raw["sectors"]["unknown_rate"]
+    assert guarded["sectors"]["dangerous"] <= raw["sectors"]["dangerous"]
+    # Unguarded, the fills complete sectors the raw depth leaves unknown, and some of them read too far.
+    assert own["sectors"]["unknown_rate"] < raw["sectors"]["unknown_rate"]
+    assert own["sectors"]["dangerous"] > raw["sectors"]["dangerous"]
+    assert guarded["bands"] == own["bands"]                                     # pixels are the enhancer's own
