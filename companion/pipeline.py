@@ -174,7 +174,8 @@ class Pipeline:
         fusion_state, scale, acquiring = "off", 1.0, False
         if self.fusion is not None:
             fused = self.fusion.update(frame, range_sample, attitude, now_s)
-            frame, exclude = fused.frame, fused.ground_mask
+            frame = fused.frame
+            exclude = fused.ground_mask if self.cfg.fusion.ground_reject else None
             fusion_state, scale = fused.state, fused.scale
             acquiring = fused.reason.startswith("acquiring")
         t2 = time.perf_counter()
@@ -216,7 +217,8 @@ class Pipeline:
         depth, exclude = camera_frame.depth_m, None
         if fused is not None:
             depth = fused.corrected(depth)
-            exclude = self.fusion.ground_mask_for(camera_frame.depth_m)
+            if self.cfg.fusion.ground_reject:
+                exclude = self.fusion.ground_mask_for(camera_frame.depth_m)
         return geometry.obstacle_distances_cm(depth, camera_frame.intrinsics, camera_frame.mount, roll, pitch,
                                               layout, self.cfg.obstacle, exclude_mask=exclude)
 

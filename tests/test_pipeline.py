@@ -228,3 +228,21 @@ def test_the_guard_compares_against_the_camera_depth_corrected_and_without_its_g
                                                     layout, cfg.obstacle)
             naive_differs |= list(geometry.guard_distances(ra.distances_cm, raw_cm)) != list(ra.distances_cm)
     assert corrected_any and naive_differs
+
+
+def test_fusion_ground_reject_false_keeps_the_ground_pixels():
+    """fusion.ground_reject = false: the ground the fusion finds is not taken out of the obstacles (it
+    was ignored until 2026-12-17); the ground then reads as obstacles, nearer than with the mask."""
+    from companion.daemon import make_pipeline
+    from sitl.measure import fusion_inputs
+    cores = {rej: make_pipeline(load_config(None, {"enhancer.name": "none", "rangefinder.source": "sim",
+                                                   "fusion.ground_reject": rej})) for rej in (True, False)}
+    nearer = 0
+    for fr, sample, att, now_s, _t in fusion_inputs(1.10, 0.0, 300.0, 6, 15.0, "640x360", seed=0):
+        fr, att, now_s = replace(fr, t_s=fr.t_s + 1.0), replace(att, t_s=att.t_s + 1.0), now_s + 1.0
+        sample = replace(sample, t_s=sample.t_s + 1.0) if sample is not None else None
+        kept = cores[False].on_frame(fr, att, sample, now_s).distances_cm.astype(int)
+        masked = cores[True].on_frame(fr, att, sample, now_s).distances_cm.astype(int)
+        assert (kept <= masked).all()               # more obstacle pixels can only lower an element
+        nearer += int((kept < masked).sum())
+    assert nearer > 0
