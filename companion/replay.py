@@ -187,8 +187,13 @@ class _FrameIndex:
 
 
 def recorded_config(info: dict, run_dir: Path) -> Config:
+    conf = info.get("config", {})
+    enh = conf.get("enhancer") if isinstance(conf, dict) else None
+    if isinstance(enh, dict) and "guard" not in enh:
+        # Recorded before the sector guard existed: its messages were the enhancer's own sectors.
+        conf = {**conf, "enhancer": {**enh, "guard": False}}
     try:
-        return config_from_dict(info.get("config", {}))
+        return config_from_dict(conf)
     except ConfigError as exc:
         raise LogError(f"'{run_dir}': its recorded configuration is not valid for this version: {exc}") from exc
 

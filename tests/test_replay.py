@@ -251,3 +251,14 @@ def test_a_companion_sitl_run_replays_identically(tmp_path):
     _against, reports = check(result, set(), {})
     assert all(r.ok for r in reports), [(r.kind, r.missing, r.extra, r.differences[:3]) for r in reports]
     assert len(result.outputs["DISTANCE_SENSOR"]) > 20
+
+
+def test_a_run_recorded_before_the_sector_guard_replays_without_it(tmp_path):
+    """Runs recorded before enhancer.guard existed sent the enhancer's own sectors; replayed, they get the
+    same (guard off), while a run that recorded the key keeps what it recorded."""
+    from companion.replay import recorded_config
+    old = {"config": {"enhancer": {"name": "ours", "device": "auto"}}}
+    assert recorded_config(old, tmp_path).enhancer.guard is False
+    new = {"config": {"enhancer": {"name": "ours", "guard": True}}}
+    assert recorded_config(new, tmp_path).enhancer.guard is True
+    assert recorded_config({"config": {}}, tmp_path).enhancer.guard is True    # no enhancer section: defaults
