@@ -455,11 +455,12 @@ class FusionResult:
     raw_scale: float | None = None      # this frame's own estimate, before smoothing (None: none)
     ground_px: int = 0                  # inliers of this frame's fit
     nearer_only: bool = False           # the correction was applied only where it brings depth nearer
+    applied: bool = False               # a correction was applied (scale 1 and offset 0 can be one)
 
     def corrected(self, depth_m: np.ndarray) -> np.ndarray:
         """Another depth image of the same frame (the camera's own, before the enhancer) corrected as
         this result's was; the image itself when nothing was applied."""
-        if self.scale == 1.0 and self.offset_m == 0.0:
+        if not self.applied:
             return depth_m
         return correct_depth(depth_m, self.scale, self.offset_m, self.nearer_only)
 
@@ -1007,7 +1008,7 @@ class ScaleFusion:
             return FusionResult(frame, 1.0, 0.0, state, mask, 0.0, reason, raw_scale, inliers)
         out = correct_depth(frame.depth_m, est.scale, est.offset_m, nearer_only)
         return FusionResult(frame.with_depth(out), est.scale, float(est.confidence), state, mask,
-                            est.offset_m, reason, raw_scale, inliers, nearer_only)
+                            est.offset_m, reason, raw_scale, inliers, nearer_only, applied=True)
 
 
 __all__ = ["ScaleFusion", "FusionResult", "STATES", "correct_depth", "body_from_camera", "level_from_body",
