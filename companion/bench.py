@@ -86,10 +86,10 @@ def host_speed(repeats: int = 7) -> dict:
             "python_ms": {"min": min(py), "p50": float(np.median(py))}}
 
 
-def rss_mb() -> float:
-    """Resident set size of this process in MiB (Linux /proc; NaN elsewhere)."""
+def rss_mb(pid: int | str = "self") -> float:
+    """Resident set size of this process (or of ``pid``) in MiB (Linux /proc; NaN elsewhere)."""
     try:
-        with open("/proc/self/statm") as fh:
+        with open(f"/proc/{pid}/statm") as fh:
             return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
     except (OSError, ValueError, IndexError):
         return float("nan")
@@ -352,8 +352,16 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
         "rss_growth_mb": growth, "rss_slope_mb_per_min": slope * 60.0,
         "rss_per_frame_bytes": slope * 2 ** 20 / max(1e-9, frames / window_s) if np.isfinite(slope) else None,
         "errors": summary["errors"], "violations": violations[:10],
-        "tables_ahead": geometry.ahead_state(),
+        "tables_ahead": _tables_ahead(),
     }
+
+
+def _tables_ahead() -> dict:
+    """Where the geometry builds its tables ahead, with the worker's resident size when it is a process
+    (not in the daemon's RSS above)."""
+    from . import geometry
+    state = geometry.ahead_state()
+    return {**state, "rss_mb": rss_mb(state["pid"]) if state["pid"] is not None else None}
 
 
 # --- part 2: the depth model ---------------------------------------------------------------------

@@ -710,21 +710,15 @@ def _table_process(shape: tuple[int, int]):
 
 
 def ahead_state() -> dict:
-    """Where tables are built ahead now: {"where": "process" | "thread" | "none", "pid", "rss_mb"} (the
-    worker's pid and resident size, for the bench's report)."""
+    """Where tables are built ahead now: {"where": "process" | "thread" | "none", "pid"} (the worker's
+    pid when it is a process)."""
     if _PARTS < 2:
-        return {"where": "none", "pid": None, "rss_mb": None}
+        return {"where": "none", "pid": None}
     with _PROC_LOCK:
         proc = _PROC
     if proc is None or proc.dead or not proc.ready.is_set():
-        return {"where": "thread", "pid": None, "rss_mb": None}
-    rss = None
-    try:
-        with open(f"/proc/{proc.pid}/status") as f:
-            rss = next((int(line.split()[1]) / 1024.0 for line in f if line.startswith("VmRSS:")), None)
-    except OSError:
-        pass
-    return {"where": "process", "pid": proc.pid, "rss_mb": rss}
+        return {"where": "thread", "pid": None}
+    return {"where": "process", "pid": proc.pid}
 
 
 def _close_process() -> None:
