@@ -9,6 +9,7 @@ The long version (docs/reliability.md) is the same test for longer, frames recor
 from __future__ import annotations
 
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -16,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from companion.bench import rss_mb
 from sitl.fake_autopilot import FakeAutopilot
 from tests.test_daemon import free_port
 from tests.test_process import run_dirs
@@ -25,16 +27,6 @@ SOAK_S = float(os.environ.get("COMPANION_SOAK_S", "60"))
 # RSS rises ~5 MB over 5 min, then stays flat to the kB); a leak keeps growing after that.
 WARMUP_S = 20.0 if SOAK_S <= 120 else 300.0
 FRAMES = os.environ.get("COMPANION_SOAK_FRAMES", "0") == "1"
-
-
-def rss_mb(pid: int) -> float | None:
-    try:
-        for line in open(f"/proc/{pid}/status"):
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
 
 
 def test_soak_memory_flat_and_no_errors(tmp_path):
@@ -51,7 +43,7 @@ def test_soak_memory_flat_and_no_errors(tmp_path):
         try:
             while proc.poll() is None:
                 mb = rss_mb(proc.pid)
-                if mb is not None:
+                if math.isfinite(mb):                # NaN once the process is gone
                     samples.append((time.monotonic() - t0, mb))
                 time.sleep(1.0)
             out = proc.stdout.read().decode()
