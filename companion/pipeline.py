@@ -191,8 +191,8 @@ class Pipeline:
                                                    roll, pitch, layout, self.cfg.obstacle,
                                                    exclude_mask=exclude)
         if self._guarded:
-            distances = geometry.guard_distances(distances, self._camera_distances(camera_frame, fused, roll, pitch,
-                                                                                   layout))
+            distances = geometry.guard_distances(distances, self._camera_distances(
+                camera_frame, fused, exclude is not None, roll, pitch, layout))
         t3 = time.perf_counter()
         timings["geometry"] = (t3 - t2) * 1e3
         # Fresh only once the frame made it through every stage: a stage that raises on
@@ -211,14 +211,16 @@ class Pipeline:
         timings["encode"] = (time.perf_counter() - t3) * 1e3
         return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings, acquiring)
 
-    def _camera_distances(self, camera_frame: DepthFrame, fused, roll: float, pitch: float, layout) -> np.ndarray:
-        """The distances of the camera's own depth, corrected and with its ground taken out as the enhanced
-        depth's were (the same frame, attitude and tables): what the sector guard compares against."""
+    def _camera_distances(self, camera_frame: DepthFrame, fused, without_ground: bool, roll: float, pitch: float,
+                          layout) -> np.ndarray:
+        """The distances of the camera's own depth, corrected and (``without_ground``: the enhanced depth's
+        ground was taken out) with its own ground taken out, as the enhanced depth's were (the same frame,
+        attitude and tables): what the sector guard compares against."""
         depth, exclude = camera_frame.depth_m, None
         if fused is not None:
             depth = fused.corrected(depth)
-            if self.cfg.fusion.ground_reject:
-                exclude = self.fusion.ground_mask_for(camera_frame.depth_m)
+        if without_ground:
+            exclude = self.fusion.ground_mask_for(camera_frame.depth_m)
         return geometry.obstacle_distances_cm(depth, camera_frame.intrinsics, camera_frame.mount, roll, pitch,
                                               layout, self.cfg.obstacle, exclude_mask=exclude)
 
