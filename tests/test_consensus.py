@@ -1,5 +1,6 @@
-"""The `consensus` enhancer: smoothing that never moves a measurement farther, fills only inside flat,
-well-measured neighbourhoods, unknown kept unknown."""
+"""The `consensus` enhancer: smoothing among agreeing measurements (never farther when the sector guard
+is off), fills only inside flat, well-measured neighbourhoods away from depth edges, unknown kept
+unknown."""
 
 import dataclasses
 import numpy as np
@@ -24,23 +25,42 @@ def test_registered_by_name():
     assert isinstance(make_enhancer("consensus", EnhancerConfig()), Consensus)
 
 
-def test_noise_on_a_plane_averages_out_and_nothing_moves_farther():
+def test_noise_on_a_plane_averages_out_without_bias():
     rng = np.random.default_rng(0)
     depth = (4.0 * (1 + rng.normal(0, 0.02, (H, W)))).astype(np.float32)
     out = run(depth)
     assert np.isfinite(out.depth_m).all()
     err_in = np.abs(depth - 4.0).mean()
     err_out = np.abs(out.depth_m - 4.0).mean()
-    assert err_out < 0.6 * err_in
-    assert (out.depth_m <= depth).all()          # never farther than measured
+    assert err_out < 0.3 * err_in                # 65 samples: noise falls ~8x
+    assert abs(float(np.median(out.depth_m)) - 4.0) < 0.01
+    assert (out.depth_m > depth).any()           # the plain mean: half the pixels move farther
     assert (out.confidence == 1.0).all()
+
+
+def test_without_the_sector_guard_nothing_moves_farther():
+    rng = np.random.default_rng(0)
+    depth = (4.0 * (1 + rng.normal(0, 0.02, (H, W)))).astype(np.float32)
+    out = run(depth, guard=False)
+    assert (out.depth_m <= depth).all()          # nothing else would keep a sector from reading farther
+    assert np.abs(out.depth_m - 4.0).mean() < np.abs(depth - 4.0).mean()
+
+
+def test_the_mean_leaves_out_values_beyond_rel_of_the_pixel_itself():
+    depth = np.full((H, W), 5.0, np.float32)
+    depth[:, 40:] = 4.0                          # 25 % nearer in inverse depth: never averaged in
+    depth[10, 10] = 5.2                          # within 10 % of its neighbours: pulled to their mean
+    out = run(depth)
+    assert (out.depth_m[:, 41:] == 4.0).all()
+    assert np.allclose(out.depth_m[:, 20:39], 5.0, rtol=1e-6)
+    assert out.depth_m[10, 10] == pytest.approx(1 / ((64 / 5.0 + 1 / 5.2) / 65), rel=1e-5)
 
 
 def test_a_thin_pole_before_a_wall_keeps_its_measured_depth():
     depth = np.full((H, W), 6.0, np.float32)
     depth[:, 40:42] = 1.5                        # 2 px wide: a minority in every window around it
     out = run(depth)
-    assert (out.depth_m[:, 40:42] == 1.5).all()
+    assert np.allclose(out.depth_m[:, 40:42], 1.5, rtol=1e-6)   # its own mean: 1/(1/1.5) rounds
     # the wall beside it is not pulled nearer by the pole either (it disagrees, so it is not averaged in)
     assert np.allclose(out.depth_m[:, :38], 6.0, rtol=1e-5)
 
@@ -105,15 +125,45 @@ def test_confidence_min_drops_weakly_supported_fills():
     assert loose.confidence[20, 20] == pytest.approx(0.5 + 0.5 * 4 / 13)
 
 
-def test_on_a_real_low_light_scene_it_is_nearer_never_farther_and_covers_more():
+def test_holes_near_a_depth_edge_stay_unknown():
+    depth = np.full((H, W), 6.0, np.float32)
+    depth[:, 60:] = 2.0                          # a foreground object
+    depth[30, 45] = np.nan                       # 15 px from its edge: where fattening and mismatches sit
+    depth[30, 10] = np.nan                       # 50 px from it
+    out = run(depth)
+    assert np.isnan(out.depth_m[30, 45]) and out.confidence[30, 45] == 0.0
+    assert out.depth_m[30, 10] == pytest.approx(6.0)
+
+
+def test_at_range_the_fill_tolerance_is_the_matchers_disparity_noise():
+    # fx * baseline = 12 px m: 14-16 m is 0.86-0.75 px of disparity, 13 % apart in inverse depth but
+    # 0.11 px; the 10 m object 15 px away is 0.45 px nearer, no depth edge at the matcher's scale.
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(14.0, 16.0, (H, W)).astype(np.float32)
+    depth[:, 60:] = 10.0
+    depth[30, 45] = np.nan
+    out = run(depth)
+    assert 14.0 <= out.depth_m[30, 45] <= 16.0
+    no_px = Consensus(EnhancerConfig(), fill_spread_px=0.0).enhance(
+        DepthFrame(t_s=0.0, depth_m=depth, intrinsics=INTR))
+    assert np.isnan(no_px.depth_m[30, 45])         # 3 % in inverse depth alone: too strict at range
+    blind = Consensus(EnhancerConfig()).enhance(
+        DepthFrame(t_s=0.0, depth_m=depth, intrinsics=dataclasses.replace(INTR, baseline_m=0.0)))
+    assert np.isnan(blind.depth_m[30, 45])         # no baseline, no disparity: the relative tests only
+
+
+def test_on_a_real_low_light_scene_it_is_more_accurate_and_covers_more():
     from companion.evaluate import band_metrics, scene_sequences
     (name, seq), = scene_sequences(str(SHARED_DATA / "middlebury2014"), "scenes:Adirondack", 3.0, 1, 0, 0)
     sample = seq[0]
-    out = Consensus().enhance(sample.frame)
     raw = sample.frame.depth_m
     m = np.isfinite(raw) & (raw > 0)
-    assert (out.depth_m[m] <= raw[m]).all()
     b_raw = band_metrics(raw, sample.gt_depth_m)
-    b_out = band_metrics(out.depth_m, sample.gt_depth_m)
-    assert b_out["0-2"].covered > b_raw["0-2"].covered
-    assert b_out["0-2"].result()["absrel"] < b_raw["0-2"].result()["absrel"]
+    for guard in (True, False):
+        out = Consensus(EnhancerConfig(guard=guard)).enhance(sample.frame)
+        b_out = band_metrics(out.depth_m, sample.gt_depth_m)
+        for band in ("0-2", "2-5.5"):
+            assert b_out[band].covered > b_raw[band].covered
+        assert b_out["0-2"].result()["absrel"] < b_raw["0-2"].result()["absrel"]
+        if not guard:
+            assert (out.depth_m[m] <= raw[m]).all()

@@ -12,9 +12,9 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
                   that median is replaced by it; reset on a size change, a time jump or ``reset()``.
 - ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
                   both images (so left/right correspondence is kept), then SGBM again.
-- ``consensus``   each measurement averaged with the neighbours that agree with it (outliers left as
-                  measured), and a hole filled only where its 5x5 neighbourhood is measured and flat,
-                  with the nearest value there.
+- ``consensus``   each measurement averaged with the neighbours within 10 % of it (outliers left as
+                  measured), and a hole filled only where its 5x5 neighbourhood is measured and flat
+                  and no depth edge is near, with the nearest value there.
 """
 
 from __future__ import annotations
@@ -262,50 +262,77 @@ class Photometric:
 
 
 class Consensus:
-    """``consensus``: smooth what agrees, fill only what is surrounded, never move anything farther.
+    """``consensus``: smooth what agrees, fill only what is surrounded and away from depth edges.
 
-    1. A measurement within ``rel`` (inverse depth) of the median of the measurements around it
-       (~6x6 px) takes the mean of the agreeing measurements in its 15x15 px, or keeps its own
-       value where that mean is farther: noise on a surface averages out, and nothing is ever
-       reported farther than it was measured. A measurement that disagrees (a thin pole before a
-       wall, an edge, a mismatch) is left exactly as measured.
+    1. Each measurement takes the mean, in inverse depth, of the measurements within ``rel`` of its
+       own value among itself and the 64 odd-offset neighbours of its 15x15 px (a range-restricted
+       box filter): noise on a surface averages out, and a value on the other side of an edge (a
+       thin pole before a wall, a mismatch) never enters the mean, so a measurement without agreeing
+       neighbours is left exactly as measured. With the sector guard on (``enhancer.guard``, the
+       default) the mean is taken as it is; with the guard off it may only move a measurement
+       nearer, never farther, because then nothing else keeps a sector from reading farther than
+       the camera measured it (docs/models.md).
     2. A hole (NaN) is filled only where at least ``fill_min`` of its 5x5 neighbours are measured
-       and the farthest of them is within ``fill_spread`` of the nearest — a small gap inside one
-       surface — and with the NEAREST of them.
-    The median is cv2.medianBlur (3x3 at half resolution) on an 8-bit log code of inverse depth
-    over the frame's measured range, with holes alternately coded 0 and 255 in a checkerboard: in
-    any window the holes then split (nearly) evenly below and above, so the window's median is the
-    median of its measurements. It only picks the agreeing set; the values come from the
-    measurements themselves. Parameters were chosen on the training scenes (docs/models.md).
+       and the farthest of them is within ``fill_spread`` (inverse depth) or ``fill_spread_px`` of
+       disparity of the nearest — a small gap inside one surface; the pixel tolerance is the
+       matcher's sub-pixel noise, which dominates at range — and with the NEAREST of them; and not
+       within ``EDGE_PX`` // 2 px of a depth edge (measurements in the 41x41 px around it spread by
+       more than ``edge_spread`` and ``edge_spread_px``), where the low-light matcher's gross
+       errors sit: foreground fattened over the background, a repeated pattern matched at the
+       wrong period.
+    Parameters were chosen on the training scenes (docs/models.md).
     """
 
     name = "consensus"
-    SMOOTH_PX = 15
-    MEDIAN_HALF_PX = 3            # at half resolution: a ~6x6 px neighbourhood
+    SMOOTH_HALF_PX = 7            # 15x15 px, sampled at the odd offsets (8x8) plus the pixel itself
     FILL_PX = 5
+    EDGE_PX = 41
 
     def __init__(self, cfg: EnhancerConfig | None = None, rel: float = 0.10, fill_min: int = 12,
-                 fill_spread: float = 0.03) -> None:
+                 fill_spread: float = 0.03, fill_spread_px: float = 0.5, edge_spread: float = 0.15,
+                 edge_spread_px: float = 2.0) -> None:
         self.cfg = cfg or EnhancerConfig()
         self.rel = rel
         self.fill_min = fill_min
         self.fill_spread = fill_spread
-        self._board: np.ndarray | None = None
+        self.edge_spread = edge_spread
+        self.fill_spread_px = fill_spread_px
+        self.edge_spread_px = edge_spread_px
         self._one: np.ndarray | None = None
+        self._offsets: tuple[tuple[int, int], np.ndarray] | None = None
 
     def reset(self) -> None:
         pass
-
-    def _checkerboard(self, shape) -> np.ndarray:
-        if self._board is None or self._board.shape != shape:
-            yy, xx = np.indices(shape)
-            self._board = ((yy + xx) % 2 == 1).astype(np.uint8) * 255
-        return self._board
 
     def _ones(self, shape) -> np.ndarray:
         if self._one is None or self._one.shape != shape:
             self._one = np.ones(shape, np.float32)
         return self._one
+
+    def _flat_offsets(self, width_padded: int) -> np.ndarray:
+        """Flat-index offsets of the odd-offset neighbours in a padded image of this width."""
+        if self._offsets is None or self._offsets[0] != width_padded:
+            r = self.SMOOTH_HALF_PX
+            steps = range(-r, r + 1, 2)
+            self._offsets = (width_padded, np.array([dy * width_padded + dx for dy in steps for dx in steps]))
+        return self._offsets[1]
+
+    def _smooth(self, q: np.ndarray, ys: np.ndarray, xs: np.ndarray, nearer_only: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Range-restricted mean at the measured pixels (ys, xs); returns (new q, changed mask)."""
+        r = self.SMOOTH_HALF_PX
+        qp = np.pad(q, r)                   # holes and the border are 0: never within rel of a measurement
+        wp = qp.shape[1]
+        flat = qp.ravel()
+        base = (ys + r) * wp + (xs + r)
+        qc = flat[base]
+        qn = flat[base[:, None] + self._flat_offsets(wp)[None, :]]          # (N, 64)
+        ok = np.abs(qn - qc[:, None]) <= (qc * np.float32(self.rel))[:, None]
+        num = qc + np.einsum("ij,ij->i", qn, ok.astype(np.float32))
+        cnt = 1.0 + np.count_nonzero(ok, axis=1).astype(np.float32)
+        mean = num / cnt
+        if nearer_only:
+            mean = np.maximum(mean, qc)
+        return mean, cnt > 1
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
         d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
@@ -319,31 +346,10 @@ class Consensus:
             r = np.float32(1.0) / d
         q = np.zeros(shape, np.float32)
         cv2.copyTo(r, mu8, q)                                   # inverse depth, holes 0
-        # Agreeing set: within rel of the measurement-only median of the ~6x6 px around, taken at
-        # half resolution (3x3 on every other row and column).
-        hq, hm = q[::2, ::2], mu8[::2, ::2]
-        logq = cv2.log(hq + (hm == 0).astype(np.float32))
-        lo, hi = cv2.minMaxLoc(logq, mask=hm)[:2]
-        step = max(hi - lo, 1e-6) / 253.0
-        code = self._checkerboard(hq.shape).copy()
-        cv2.copyTo(cv2.convertScaleAbs(logq, alpha=1.0 / step, beta=1.0 - lo / step), hm, code)
-        hmed = cv2.medianBlur(code, self.MEDIAN_HALF_PX)
-        hmed_q = cv2.exp(hmed.astype(np.float32) * np.float32(step) + np.float32(lo - step))
-        hmed_q[(hmed == 0) | (hmed == 255)] = np.nan            # no measurements there: agrees with nothing
-        med_q = cv2.resize(hmed_q, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
-        agree = cv2.compare(cv2.absdiff(q, med_q), med_q * np.float32(self.rel), cv2.CMP_LE)
-        cv2.bitwise_and(agree, mu8, dst=agree)
-        # Smoothing: the mean of the agreeing neighbours in 15x15 px, never farther than measured.
-        # Even 2 % farther lifts a pixel near the top of the height band out of it and can turn a
-        # sector free (found on the yard, docs/models.md); a nearer value only moves a pixel
-        # toward the camera's height, never out of the band.
-        k = (self.SMOOTH_PX, self.SMOOTH_PX)
-        qa = np.zeros(shape, np.float32)
-        cv2.copyTo(q, agree, qa)
-        num = cv2.boxFilter(qa, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(agree, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        ys, xs = np.nonzero(mu8)
+        mean, changed = self._smooth(q, ys, xs, nearer_only=not self.cfg.guard)
         out_q = q.copy()
-        cv2.copyTo(cv2.max(cv2.divide(num, den, scale=255.0), q), agree, out_q)
+        out_q[ys[changed], xs[changed]] = mean[changed]
         # Fills: a hole (NaN, not +-inf) with >= fill_min of its 5x5 neighbours measured and the
         # farthest of them within fill_spread of the nearest takes the nearest (largest q). In
         # r = 1/d a +-inf or negative neighbour is 0 or below, so it blocks the fill (a hole
@@ -355,8 +361,23 @@ class Consensus:
         cv2.patchNaNs(r, math.inf)
         q_far = cv2.erode(r, kernel)
         fill = cv2.compare(cnt, 255.0 * self.fill_min, cv2.CMP_GE)
-        cv2.bitwise_and(fill, cv2.compare(q_far, q_near * np.float32(1.0 - self.fill_spread), cv2.CMP_GE), dst=fill)
+        flat = cv2.compare(q_far, q_near * np.float32(1.0 - self.fill_spread), cv2.CMP_GE)
+        fb = frame.intrinsics.fx * frame.intrinsics.baseline_m       # disparity px = fb * q
+        if self.fill_spread_px > 0 and fb > 0:
+            cv2.bitwise_or(flat, cv2.compare(q_far, q_near - np.float32(self.fill_spread_px / fb), cv2.CMP_GE), dst=flat)
+        cv2.bitwise_and(fill, flat, dst=fill)
         cv2.bitwise_and(fill, cv2.compare(d, d, cv2.CMP_NE), dst=fill)        # only NaN holes
+        # ... and none near a depth edge: the measurements of the 41x41 px around within edge_spread.
+        edge = np.ones((self.EDGE_PX, self.EDGE_PX), np.uint8)
+        q_meas = np.full(shape, np.inf, np.float32)
+        cv2.copyTo(q, mu8, q_meas)
+        q_far_edge = cv2.erode(q_meas, edge)
+        q_near_edge = cv2.dilate(q, edge)
+        no_edge = cv2.compare(cv2.multiply(q_far_edge, 1.0 + self.edge_spread), q_near_edge, cv2.CMP_GE)
+        if self.edge_spread_px > 0 and fb > 0:
+            cv2.bitwise_or(no_edge, cv2.compare(q_far_edge, q_near_edge - np.float32(self.edge_spread_px / fb),
+                                                cv2.CMP_GE), dst=no_edge)
+        cv2.bitwise_and(fill, no_edge, dst=fill)
         cv2.copyTo(q_near, fill, out_q)
         # Confidence: 1 measured, 0.5 (fill_min neighbours) .. 1 (all 25) for a fill.
         n_win = float(f[0] * f[1])
@@ -371,6 +392,11 @@ class Consensus:
             r = np.float32(1.0) / out_q
         depth = np.full(shape, np.nan, np.float32)
         cv2.copyTo(r, fill, depth)
-        cv2.copyTo(cv2.min(r, d), mu8, depth)                 # min: 1/(1/d) may round an ulp farther
+        cv2.copyTo(r, mu8, depth)
+        keep = mu8.copy()                                       # measurements without agreeing neighbours:
+        keep[ys[changed], xs[changed]] = 0                      # exactly as measured (1/(1/d) may round)
+        cv2.copyTo(d, keep, depth)
+        if not self.cfg.guard:
+            cv2.copyTo(cv2.min(depth, d), mu8, depth)           # min: 1/(1/d) may round an ulp farther
         cv2.copyTo(d, inf, depth)                               # too close / too far pass through
         return frame.with_depth(depth, conf)
