@@ -53,7 +53,7 @@ def test_the_mean_leaves_out_values_beyond_rel_of_the_pixel_itself():
     out = run(depth)
     assert (out.depth_m[:, 41:] == 4.0).all()
     assert np.allclose(out.depth_m[:, 20:39], 5.0, rtol=1e-6)
-    assert out.depth_m[10, 10] == pytest.approx(1 / ((64 / 5.0 + 1 / 5.2) / 65), rel=1e-5)
+    assert out.depth_m[10, 10] == pytest.approx(1 / ((32 / 5.0 + 1 / 5.2) / 33), rel=1e-5)   # 32 neighbours + itself
 
 
 def test_a_thin_pole_before_a_wall_keeps_its_measured_depth():

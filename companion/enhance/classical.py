@@ -310,29 +310,34 @@ class Consensus:
         return self._one
 
     def _flat_offsets(self, width_padded: int) -> np.ndarray:
-        """Flat-index offsets of the odd-offset neighbours in a padded image of this width."""
+        """Flat-index offsets, in a padded image of this width, of the neighbours the mean reads: the
+        odd offsets of the 15x15 px in a checkerboard (32; all 64 measured the same on the training
+        scenes, at twice the time)."""
         if self._offsets is None or self._offsets[0] != width_padded:
-            r = self.SMOOTH_HALF_PX
-            steps = range(-r, r + 1, 2)
-            self._offsets = (width_padded, np.array([dy * width_padded + dx for dy in steps for dx in steps]))
+            steps = range(-self.SMOOTH_HALF_PX, self.SMOOTH_HALF_PX + 1, 2)
+            self._offsets = (width_padded, np.array([dy * width_padded + dx for i, dy in enumerate(steps)
+                                                     for j, dx in enumerate(steps) if (i + j) % 2 == 0]))
         return self._offsets[1]
 
     def _smooth(self, q: np.ndarray, ys: np.ndarray, xs: np.ndarray, nearer_only: bool) -> tuple[np.ndarray, np.ndarray]:
         """Range-restricted mean at the measured pixels (ys, xs); returns (new q, changed mask)."""
         r = self.SMOOTH_HALF_PX
-        qp = np.pad(q, r)                   # holes and the border are 0: never within rel of a measurement
-        wp = qp.shape[1]
-        flat = qp.ravel()
+        qp = cv2.copyMakeBorder(q, r, r, r, r, cv2.BORDER_CONSTANT, value=0.0)   # holes and border are 0:
+        wp = qp.shape[1]                                                           # never within rel of a value
+        flat = qp.reshape(-1)
         base = (ys + r) * wp + (xs + r)
         qc = flat[base]
-        qn = flat[base[:, None] + self._flat_offsets(wp)[None, :]]          # (N, 64)
-        ok = np.abs(qn - qc[:, None]) <= (qc * np.float32(self.rel))[:, None]
-        num = qc + np.einsum("ij,ij->i", qn, ok.astype(np.float32))
-        cnt = 1.0 + np.count_nonzero(ok, axis=1).astype(np.float32)
-        mean = num / cnt
+        qn = flat[base[:, None] + self._flat_offsets(wp)[None, :]]          # (N, 32)
+        diff = qn - qc[:, None]
+        np.abs(diff, out=diff)
+        ok = diff <= (qc * np.float32(self.rel))[:, None]
+        qn *= ok
+        num = qn.sum(axis=1) + qc
+        cnt = np.count_nonzero(ok, axis=1)
+        mean = num / (cnt + 1).astype(np.float32)
         if nearer_only:
             mean = np.maximum(mean, qc)
-        return mean, cnt > 1
+        return mean, cnt > 0
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
         d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
@@ -346,10 +351,12 @@ class Consensus:
             r = np.float32(1.0) / d
         q = np.zeros(shape, np.float32)
         cv2.copyTo(r, mu8, q)                                   # inverse depth, holes 0
-        ys, xs = np.nonzero(mu8)
+        pts = cv2.findNonZero(mu8).reshape(-1, 2)                 # (N, 2) x, y of the measurements
+        xs, ys = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
         mean, changed = self._smooth(q, ys, xs, nearer_only=not self.cfg.guard)
+        moved = ys[changed] * shape[1] + xs[changed]              # flat indices of the smoothed ones
         out_q = q.copy()
-        out_q[ys[changed], xs[changed]] = mean[changed]
+        out_q.reshape(-1)[moved] = mean[changed]
         # Fills: a hole (NaN, not +-inf) with >= fill_min of its 5x5 neighbours measured and the
         # farthest of them within fill_spread of the nearest takes the nearest (largest q). In
         # r = 1/d a +-inf or negative neighbour is 0 or below, so it blocks the fill (a hole
@@ -394,7 +401,7 @@ class Consensus:
         cv2.copyTo(r, fill, depth)
         cv2.copyTo(r, mu8, depth)
         keep = mu8.copy()                                       # measurements without agreeing neighbours:
-        keep[ys[changed], xs[changed]] = 0                      # exactly as measured (1/(1/d) may round)
+        keep.reshape(-1)[moved] = 0                             # exactly as measured (1/(1/d) may round)
         cv2.copyTo(d, keep, depth)
         if not self.cfg.guard:
             cv2.copyTo(cv2.min(depth, d), mu8, depth)           # min: 1/(1/d) may round an ulp farther
