@@ -192,6 +192,12 @@ def recorded_config(info: dict, run_dir: Path) -> Config:
     if isinstance(enh, dict) and "guard" not in enh:
         # Recorded before the sector guard existed: its messages were the enhancer's own sectors.
         conf = {**conf, "enhancer": {**enh, "guard": False}}
+    resolved = (info.get("model") or {}).get("resolved")
+    enh = conf.get("enhancer") if isinstance(conf, dict) else None
+    if isinstance(enh, dict) and enh.get("name", "default") == "default" and isinstance(resolved, str) and resolved:
+        # 'default' ran as whatever the manifest named then (none until 2026-12-17, consensus since):
+        # replay that enhancer, not today's default.
+        conf = {**conf, "enhancer": {**enh, "name": resolved}}
     try:
         return config_from_dict(conf)
     except ConfigError as exc:

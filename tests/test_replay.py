@@ -262,3 +262,15 @@ def test_a_run_recorded_before_the_sector_guard_replays_without_it(tmp_path):
     new = {"config": {"enhancer": {"name": "ours", "guard": True}}}
     assert recorded_config(new, tmp_path).enhancer.guard is True
     assert recorded_config({"config": {}}, tmp_path).enhancer.guard is True    # no enhancer section: defaults
+
+
+def test_a_run_with_the_default_enhancer_replays_the_one_it_ran():
+    """'default' is the manifest's choice at the time (none until 2026-12-17, consensus since): a replay
+    runs the enhancer the run resolved it to, recorded in run.json's model, not today's default."""
+    from companion.replay import recorded_config
+    then = {"config": {"enhancer": {"name": "default", "guard": True}}, "model": {"name": "default", "resolved": "none"}}
+    assert recorded_config(then, Path(".")).enhancer.name == "none"
+    named = {"config": {"enhancer": {"name": "ours"}}, "model": {"name": "ours", "resolved": "ours"}}
+    assert recorded_config(named, Path(".")).enhancer.name == "ours"
+    unknown = {"config": {"enhancer": {"name": "default"}}}                 # no model record: as configured
+    assert recorded_config(unknown, Path(".")).enhancer.name == "default"
