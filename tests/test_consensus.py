@@ -50,10 +50,15 @@ def test_the_mean_leaves_out_values_beyond_rel_of_the_pixel_itself():
     depth = np.full((H, W), 5.0, np.float32)
     depth[:, 40:] = 4.0                          # 25 % nearer in inverse depth: never averaged in
     depth[10, 10] = 5.2                          # within 10 % of its neighbours: pulled to their mean
+    depth[30, 36] = 5.2                          # the same, 4 px from the 4 m surface
     out = run(depth)
-    assert (out.depth_m[:, 41:] == 4.0).all()
-    assert np.allclose(out.depth_m[:, 20:39], 5.0, rtol=1e-6)
-    assert out.depth_m[10, 10] == pytest.approx(1 / ((32 / 5.0 + 1 / 5.2) / 33), rel=1e-5)   # 32 neighbours + itself
+    assert np.allclose(out.depth_m[:, 41:], 4.0, rtol=1e-6)
+    assert np.allclose(out.depth_m[:, 20:28], 5.0, rtol=1e-6)   # beyond 7 px of both
+    # every measurement of its 15x15 px agrees: the mean of all 225
+    assert out.depth_m[10, 10] == pytest.approx(1 / ((224 / 5.0 + 1 / 5.2) / 225), rel=1e-5)
+    # beside the edge: the mean of itself and its sampled neighbours at 5 m; a single 4 m one in it
+    # would put it below 5 m
+    assert 5.0 < out.depth_m[30, 36] < 5.1
 
 
 def test_a_thin_pole_before_a_wall_keeps_its_measured_depth():

@@ -351,12 +351,34 @@ class Consensus:
             r = np.float32(1.0) / d
         q = np.zeros(shape, np.float32)
         cv2.copyTo(r, mu8, q)                                   # inverse depth, holes 0
-        pts = cv2.findNonZero(mu8).reshape(-1, 2)                 # (N, 2) x, y of the measurements
-        xs, ys = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
-        mean, changed = self._smooth(q, ys, xs, nearer_only=not self.cfg.guard)
-        moved = ys[changed] * shape[1] + xs[changed]              # flat indices of the smoothed ones
+        q_meas = np.full(shape, np.inf, np.float32)           # inverse depth, holes +inf (for minima)
+        cv2.copyTo(q, mu8, q_meas)
+        # Where every measurement of the 15x15 px agrees with the pixel (the usual case on a lit
+        # surface), the mean of all of them is a box filter; only the rest, near edges and
+        # outliers, need the per-neighbour test (cost per measured pixel: 90 ms a frame if all did).
+        k = (2 * self.SMOOTH_HALF_PX + 1,) * 2
+        win = np.ones(k, np.uint8)
+        uniform = cv2.compare(cv2.dilate(q, win), q * np.float32(1.0 + self.rel), cv2.CMP_LE)
+        cv2.bitwise_and(uniform, cv2.compare(cv2.erode(q_meas, win), q * np.float32(1.0 - self.rel), cv2.CMP_GE),
+                        dst=uniform)
+        cv2.bitwise_and(uniform, mu8, dst=uniform)
+        n_meas = cv2.boxFilter(mu8, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)   # 255 each
+        cv2.bitwise_and(uniform, cv2.compare(n_meas, 255.0 * 1.5, cv2.CMP_GE), dst=uniform)   # not alone
+        box_mean = cv2.divide(cv2.boxFilter(q, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT), n_meas,
+                              scale=255.0)
+        if not self.cfg.guard:
+            box_mean = cv2.max(box_mean, q)
         out_q = q.copy()
-        out_q.reshape(-1)[moved] = mean[changed]
+        cv2.copyTo(box_mean, uniform, out_q)
+        edge_pts = cv2.findNonZero(cv2.bitwise_and(mu8, cv2.bitwise_not(uniform)))
+        keep = cv2.bitwise_and(mu8, cv2.bitwise_not(uniform))   # measured, not averaged (yet)
+        if edge_pts is not None:
+            pts = edge_pts.reshape(-1, 2)                         # (N, 2) x, y
+            xs, ys = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
+            mean, changed = self._smooth(q, ys, xs, nearer_only=not self.cfg.guard)
+            moved = ys[changed] * shape[1] + xs[changed]          # flat indices of the smoothed ones
+            out_q.reshape(-1)[moved] = mean[changed]
+            keep.reshape(-1)[moved] = 0
         # Fills: a hole (NaN, not +-inf) with >= fill_min of its 5x5 neighbours measured and the
         # farthest of them within fill_spread of the nearest takes the nearest (largest q). In
         # r = 1/d a +-inf or negative neighbour is 0 or below, so it blocks the fill (a hole
@@ -376,8 +398,6 @@ class Consensus:
         cv2.bitwise_and(fill, cv2.compare(d, d, cv2.CMP_NE), dst=fill)        # only NaN holes
         # ... and none near a depth edge: the measurements of the 41x41 px around within edge_spread.
         edge = np.ones((self.EDGE_PX, self.EDGE_PX), np.uint8)
-        q_meas = np.full(shape, np.inf, np.float32)
-        cv2.copyTo(q, mu8, q_meas)
         q_far_edge = cv2.erode(q_meas, edge)
         q_near_edge = cv2.dilate(q, edge)
         no_edge = cv2.compare(cv2.multiply(q_far_edge, 1.0 + self.edge_spread), q_near_edge, cv2.CMP_GE)
@@ -400,9 +420,7 @@ class Consensus:
         depth = np.full(shape, np.nan, np.float32)
         cv2.copyTo(r, fill, depth)
         cv2.copyTo(r, mu8, depth)
-        keep = mu8.copy()                                       # measurements without agreeing neighbours:
-        keep.reshape(-1)[moved] = 0                             # exactly as measured (1/(1/d) may round)
-        cv2.copyTo(d, keep, depth)
+        cv2.copyTo(d, keep, depth)                              # no agreeing neighbour: exactly as measured
         if not self.cfg.guard:
             cv2.copyTo(cv2.min(depth, d), mu8, depth)           # min: 1/(1/d) may round an ulp farther
         cv2.copyTo(d, inf, depth)                               # too close / too far pass through
