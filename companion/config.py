@@ -130,8 +130,8 @@ class EnhancerConfig:
                                    "(measured at start-up); eager, folded or mixed to force one "
                                    "(docs/performance.md)", choices=("auto", "eager", "folded", "mixed"))
     guard: bool = setting(True, "the enhanced depth's obstacle distances may only bring nearer a sector the "
-                                "camera's own depth observes; a sector it does not observe stays unknown "
-                                "(docs/models.md, 'The sector guard')")
+                                "camera's own depth observes; a sector it does not observe stays unknown; "
+                                "off, consensus smooths only nearer (docs/models.md, 'The sector guard')")
 
 
 @dataclass(frozen=True)

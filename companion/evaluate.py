@@ -457,7 +457,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights-dir", default="", help="folder with manifest.json and weights (default models/)")
     p.add_argument("--no-guard", action="store_true",
                    help="score each enhancer's own sector distances, without the sector guard the daemon "
-                        "applies (enhancer.guard)")
+                        "applies (enhancer.guard = false, as the daemon would run: consensus then smooths "
+                        "only nearer)")
     p.add_argument("--json", default=None, metavar="OUT")
     p.add_argument("--plots", default=None, metavar="DIR")
     p.add_argument("--from-json", default=None, metavar="FILE",

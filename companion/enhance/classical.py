@@ -264,11 +264,12 @@ class Photometric:
 class Consensus:
     """``consensus``: smooth what agrees, fill only what is surrounded and away from depth edges.
 
-    1. Each measurement takes the mean, in inverse depth, of the measurements within ``rel`` of its
-       own value among itself and the 64 odd-offset neighbours of its 15x15 px (a range-restricted
-       box filter): noise on a surface averages out, and a value on the other side of an edge (a
-       thin pole before a wall, a mismatch) never enters the mean, so a measurement without agreeing
-       neighbours is left exactly as measured. With the sector guard on (``enhancer.guard``, the
+    1. Each measurement takes the mean, in inverse depth, of the measurements of its 15x15 px that
+       lie within ``rel`` of its own value: all of them where the whole window agrees (a box filter),
+       else itself and those among 32 sampled neighbours (the odd offsets in a checkerboard). Noise
+       on a surface averages out, and a value on the other side of an edge (a thin pole before a
+       wall, a mismatch) never enters the mean, so a measurement without agreeing neighbours is left
+       exactly as measured. With the sector guard on (``enhancer.guard``, the
        default) the mean is taken as it is; with the guard off it may only move a measurement
        nearer, never farther, because then nothing else keeps a sector from reading farther than
        the camera measured it (docs/models.md).
@@ -284,7 +285,7 @@ class Consensus:
     """
 
     name = "consensus"
-    SMOOTH_HALF_PX = 7            # 15x15 px, sampled at the odd offsets (8x8) plus the pixel itself
+    SMOOTH_HALF_PX = 7            # 15x15 px
     FILL_PX = 5
     EDGE_PX = 41
 
@@ -299,7 +300,7 @@ class Consensus:
         self.fill_spread_px = fill_spread_px
         self.edge_spread_px = edge_spread_px
         self._one: np.ndarray | None = None
-        self._offsets: tuple[tuple[int, int], np.ndarray] | None = None
+        self._offsets: tuple[int, np.ndarray] | None = None      # (padded width, flat offsets)
 
     def reset(self) -> None:
         pass
