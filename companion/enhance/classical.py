@@ -371,8 +371,8 @@ class Consensus:
             box_mean = cv2.max(box_mean, q)
         out_q = q.copy()
         cv2.copyTo(box_mean, uniform, out_q)
-        edge_pts = cv2.findNonZero(cv2.bitwise_and(mu8, cv2.bitwise_not(uniform)))
         keep = cv2.bitwise_and(mu8, cv2.bitwise_not(uniform))   # measured, not averaged (yet)
+        edge_pts = cv2.findNonZero(keep)
         if edge_pts is not None:
             pts = edge_pts.reshape(-1, 2)                         # (N, 2) x, y
             xs, ys = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
