@@ -287,7 +287,7 @@ class Consensus:
     name = "consensus"
     SMOOTH_HALF_PX = 7            # 15x15 px
     FILL_PX = 5
-    EDGE_PX = 41
+    EDGE_PX = 41                  # = 15 + 2 * 13: tested from 15x15 extremes
 
     def __init__(self, cfg: EnhancerConfig | None = None, rel: float = 0.10, fill_min: int = 12,
                  fill_spread: float = 0.03, fill_spread_px: float = 0.5, edge_spread: float = 0.15,
@@ -359,9 +359,9 @@ class Consensus:
         # outliers, need the per-neighbour test (cost per measured pixel: 90 ms a frame if all did).
         k = (2 * self.SMOOTH_HALF_PX + 1,) * 2
         win = np.ones(k, np.uint8)
-        uniform = cv2.compare(cv2.dilate(q, win), q * np.float32(1.0 + self.rel), cv2.CMP_LE)
-        cv2.bitwise_and(uniform, cv2.compare(cv2.erode(q_meas, win), q * np.float32(1.0 - self.rel), cv2.CMP_GE),
-                        dst=uniform)
+        q_hi, q_lo = cv2.dilate(q, win), cv2.erode(q_meas, win)   # nearest and farthest measured around
+        uniform = cv2.compare(q_hi, q * np.float32(1.0 + self.rel), cv2.CMP_LE)
+        cv2.bitwise_and(uniform, cv2.compare(q_lo, q * np.float32(1.0 - self.rel), cv2.CMP_GE), dst=uniform)
         cv2.bitwise_and(uniform, mu8, dst=uniform)
         n_meas = cv2.boxFilter(mu8, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)   # 255 each
         cv2.bitwise_and(uniform, cv2.compare(n_meas, 255.0 * 1.5, cv2.CMP_GE), dst=uniform)   # not alone
@@ -398,14 +398,26 @@ class Consensus:
         cv2.bitwise_and(fill, flat, dst=fill)
         cv2.bitwise_and(fill, cv2.compare(d, d, cv2.CMP_NE), dst=fill)        # only NaN holes
         # ... and none near a depth edge: the measurements of the 41x41 px around within edge_spread.
-        edge = np.ones((self.EDGE_PX, self.EDGE_PX), np.uint8)
-        q_far_edge = cv2.erode(q_meas, edge)
-        q_near_edge = cv2.dilate(q, edge)
-        no_edge = cv2.compare(cv2.multiply(q_far_edge, 1.0 + self.edge_spread), q_near_edge, cv2.CMP_GE)
-        if self.edge_spread_px > 0 and fb > 0:
-            cv2.bitwise_or(no_edge, cv2.compare(q_far_edge, q_near_edge - np.float32(self.edge_spread_px / fb),
-                                                cv2.CMP_GE), dst=no_edge)
-        cv2.bitwise_and(fill, no_edge, dst=fill)
+        # Only the candidates are tested, each from nine 15x15 extremes 13 px apart (exact: a 15x15
+        # window clipped back into the image still covers the 41x41 window's part inside it).
+        cand = cv2.findNonZero(fill)
+        if cand is not None:
+            pts = cand.reshape(-1, 2)
+            h, w = shape
+            step = (self.EDGE_PX - k[0]) // 2
+            near = np.zeros(len(pts), np.float32)
+            far = np.full(len(pts), np.inf, np.float32)
+            for dy in (-step, 0, step):
+                yy = np.clip(pts[:, 1] + dy, 0, h - 1)
+                for dx in (-step, 0, step):
+                    xx = np.clip(pts[:, 0] + dx, 0, w - 1)
+                    np.maximum(near, q_hi[yy, xx], out=near)
+                    np.minimum(far, q_lo[yy, xx], out=far)
+            no_edge = far * np.float32(1.0 + self.edge_spread) >= near
+            if self.edge_spread_px > 0 and fb > 0:
+                no_edge |= far >= near - np.float32(self.edge_spread_px / fb)
+            off = pts[~no_edge]
+            fill[off[:, 1], off[:, 0]] = 0
         cv2.copyTo(q_near, fill, out_q)
         # Confidence: 1 measured, 0.5 (fill_min neighbours) .. 1 (all 25) for a fill.
         n_win = float(f[0] * f[1])
