@@ -172,3 +172,27 @@ def test_on_a_real_low_light_scene_it_is_more_accurate_and_covers_more():
         assert b_out["0-2"].result()["absrel"] < b_raw["0-2"].result()["absrel"]
         if not guard:
             assert (out.depth_m[m] <= raw[m]).all()
+
+
+def test_invariants_on_random_frames_of_any_size():
+    """Random sizes (down to 1x1), holes, too-close/too-far and zero pixels, with and without a baseline:
+    the infinities pass through, nothing comes out at or below 0 m, confidence stays in [0, 1], and with
+    the guard off no measurement moves farther."""
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        h, w = int(rng.integers(1, 40)), int(rng.integers(1, 60))
+        depth = rng.uniform(0.2, 30.0, (h, w)).astype(np.float32)
+        depth[rng.random((h, w)) < rng.random()] = np.nan
+        depth[rng.random((h, w)) < 0.05] = np.inf
+        depth[rng.random((h, w)) < 0.05] = -np.inf
+        depth[rng.random((h, w)) < 0.02] = 0.0
+        intr = Intrinsics(100.0, 100.0, w / 2, h / 2, w, h, float(rng.choice([0.0, 0.12])))
+        measured = np.isfinite(depth) & (depth > 0)
+        for guard in (True, False):
+            out = Consensus(EnhancerConfig(guard=guard)).enhance(DepthFrame(t_s=0.0, depth_m=depth, intrinsics=intr))
+            assert out.depth_m.shape == depth.shape and out.depth_m.dtype == np.float32
+            assert np.array_equal(out.depth_m[np.isinf(depth)], depth[np.isinf(depth)])
+            assert not (np.isfinite(out.depth_m) & (out.depth_m <= 0)).any()
+            assert ((out.confidence >= 0) & (out.confidence <= 1)).all()
+            if not guard:
+                assert (out.depth_m[measured] <= depth[measured]).all()
