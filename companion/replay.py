@@ -189,15 +189,16 @@ class _FrameIndex:
 def recorded_config(info: dict, run_dir: Path) -> Config:
     conf = info.get("config", {})
     enh = conf.get("enhancer") if isinstance(conf, dict) else None
-    if isinstance(enh, dict) and "guard" not in enh:
+    if isinstance(enh, dict):
+        enh = dict(enh)
         # Recorded before the sector guard existed: its messages were the enhancer's own sectors.
-        conf = {**conf, "enhancer": {**enh, "guard": False}}
-    resolved = (info.get("model") or {}).get("resolved")
-    enh = conf.get("enhancer") if isinstance(conf, dict) else None
-    if isinstance(enh, dict) and enh.get("name", "default") == "default" and isinstance(resolved, str) and resolved:
-        # 'default' ran as whatever the manifest named then (none until 2026-12-17, consensus since):
-        # replay that enhancer, not today's default.
-        conf = {**conf, "enhancer": {**enh, "name": resolved}}
+        enh.setdefault("guard", False)
+        resolved = (info.get("model") or {}).get("resolved")
+        if enh.get("name", "default") == "default" and isinstance(resolved, str) and resolved:
+            # 'default' ran as whatever the manifest named then (none until 2026-12-17, consensus
+            # since): replay that enhancer, not today's default.
+            enh["name"] = resolved
+        conf = {**conf, "enhancer": enh}
     try:
         return config_from_dict(conf)
     except ConfigError as exc:

@@ -407,10 +407,10 @@ class Consensus:
             step = (self.EDGE_PX - k[0]) // 2
             near = np.zeros(len(pts), np.float32)
             far = np.full(len(pts), np.inf, np.float32)
+            cols = [np.clip(pts[:, 0] + dx, 0, w - 1) for dx in (-step, 0, step)]
             for dy in (-step, 0, step):
                 yy = np.clip(pts[:, 1] + dy, 0, h - 1)
-                for dx in (-step, 0, step):
-                    xx = np.clip(pts[:, 0] + dx, 0, w - 1)
+                for xx in cols:
                     np.maximum(near, q_hi[yy, xx], out=near)
                     np.minimum(far, q_lo[yy, xx], out=far)
             no_edge = far * np.float32(1.0 + self.edge_spread) >= near
