@@ -44,7 +44,8 @@ from .vehicle import VehicleState
 POSE_RANGES = {"room": ((-0.5, 2.5), (-2.0, 2.0), (-50, 50), (0.6, 1.8)),
                "corridor": ((-1.5, 18.0), (-0.5, 0.5), (-25, 25), (0.6, 1.8)),
                "yard": ((-2.0, 8.0), (-3.0, 3.0), (-45, 45), (0.6, 2.5)),
-               "screen": ((1.0, 7.0), (-0.3, 0.3), (-10, 10), (0.8, 1.2))}
+               "screen": ((1.0, 7.0), (-0.3, 0.3), (-10, 10), (0.8, 1.2)),
+               "park": ((-3.0, 5.0), (-3.0, 3.0), (-50, 50), (0.8, 3.0))}
 
 MIDDLEBURY_TRAIN = ("Adirondack", "ArtL", "Jadeplant", "Pipes", "Playroom", "Playtable", "PlaytableP",
                     "Recycle", "Shelves", "Teddy")

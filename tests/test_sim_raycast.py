@@ -150,3 +150,21 @@ def test_scene_files_json_and_toml(tmp_path):
     (tmp_path / "bad.toml").write_text("[[primitive]\n")
     with pytest.raises(DataError, match="not valid TOML"):
         load_scene(tmp_path / "bad.toml")
+
+
+def test_park_validation_scene_is_where_its_file_says():
+    # The outdoor validation scene (docs/models.md): from 1.5 m up at the origin, looking north, the
+    # ground's Z below the centre row follows 1.5 m / tan(angle below the axis), the building stands
+    # 18 m ahead above the horizon, and nothing of the park lies inside the free space its poses use.
+    from companion.enhance.simdata import POSES, ZED_640x360, render_pair
+    scene = get_scene("park")
+    depth, left, right = render_pair(scene, 0.0, 0.0, 0.0, 1.5)
+    k = ZED_640x360
+    row = 300
+    assert depth[row, 320] == pytest.approx(1.5 * k.fy / (row - k.cy), rel=1e-3)
+    assert depth[150, 320] == pytest.approx(18.0, rel=1e-3)
+    (x0, x1), (y0, y1), _, (h0, _) = POSES["park"]
+    for x in (x0, x1):
+        for y in (y0, y1):
+            d, *_ = render_pair(scene, x, y, 0.0, h0)
+            assert np.nanmin(d[:int(k.cy) - 5]) > 1.0   # above the horizon: no primitive within 1 m

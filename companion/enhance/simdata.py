@@ -22,7 +22,8 @@ ZED_640x360 = Intrinsics(fx=264.0 * 640 / 672, fy=264.0 * 640 / 672, cx=319.5, c
 # x, y ranges (m, NED), yaw range (deg), camera height range (m) where each scene has free space.
 POSES = {"room": ((-0.5, 2.0), (-2.0, 2.0), (-45, 45), (0.8, 1.6)),
          "corridor": ((-1.5, 10.0), (-0.5, 0.5), (-20, 20), (0.8, 1.6)),
-         "yard": ((-2.0, 4.0), (-2.0, 2.0), (-40, 40), (0.8, 2.0))}
+         "yard": ((-2.0, 4.0), (-2.0, 2.0), (-40, 40), (0.8, 2.0)),
+         "park": ((-3.0, 5.0), (-3.0, 3.0), (-50, 50), (0.8, 3.0))}
 
 
 def world_from_cam(yaw_rad: float) -> np.ndarray:
