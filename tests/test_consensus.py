@@ -1,6 +1,6 @@
 """The `consensus` enhancer: smoothing among agreeing measurements (never farther when the sector guard
-is off), fills only inside flat, well-measured neighbourhoods away from depth edges or inside one local
-plane, unknown kept unknown."""
+is off), fills only inside flat, well-measured neighbourhoods away from depth edges, unknown kept
+unknown."""
 
 import dataclasses
 import numpy as np
@@ -19,11 +19,6 @@ INTR = Intrinsics(100.0, 100.0, W / 2 - 0.5, H / 2 - 0.5, W, H, 0.12)
 def run(depth, **cfg) -> DepthFrame:
     frame = DepthFrame(t_s=0.0, depth_m=depth.astype(np.float32), intrinsics=INTR)
     return Consensus(dataclasses.replace(EnhancerConfig(), **cfg)).enhance(frame)
-
-
-def run_with(depth, **kw) -> DepthFrame:
-    return Consensus(EnhancerConfig(), **kw).enhance(
-        DepthFrame(t_s=0.0, depth_m=depth.astype(np.float32), intrinsics=INTR))
 
 
 def test_registered_by_name():
@@ -82,29 +77,26 @@ def test_a_measurement_that_disagrees_is_left_exactly_as_measured():
     assert out.depth_m[30, 40] == np.float32(3.9)
 
 
-def test_a_small_hole_in_a_flat_surface_takes_the_nearest_neighbour_or_the_plane():
+def test_a_small_hole_in_a_flat_surface_takes_the_nearest_neighbour():
     depth = np.full((H, W), 5.0, np.float32)
     depth[:, : W // 2] = np.linspace(5.0, 5.05, W // 2, dtype=np.float32)[None, :]
     depth[30, 20] = np.nan
-    out = run_with(depth, planes=False)          # the 5x5 rule alone
+    out = run(depth)
     near = np.nanmin(depth[28:33, 18:23])
     assert out.depth_m[30, 20] == pytest.approx(near, rel=1e-6)
     assert 0.5 <= out.confidence[30, 20] < 1.0
-    out = run(depth)                             # the local plane: between its neighbours
-    assert depth[30, 19] < out.depth_m[30, 20] < depth[30, 21]
-    assert 0.5 <= out.confidence[30, 20] <= 0.75
 
 
 def test_holes_at_an_edge_or_without_support_stay_unknown():
     depth = np.full((H, W), 2.0, np.float32)
     depth[:, 40:] = 4.0
     depth[20:23, 39:42] = np.nan                 # a gap on the 2 m / 4 m edge: neighbours disagree
-    depth[35:60, 5:30] = np.nan                  # 25x25: nothing measured in its centre's 15x15 px
+    depth[40:50, 10:20] = np.nan                 # a 10x10 hole: its centre has no measured neighbour
     out = run(depth)
     assert np.isnan(out.depth_m[21, 40])
-    assert np.isnan(out.depth_m[47, 17])
-    assert out.confidence[47, 17] == 0.0
-    assert np.isfinite(out.depth_m[35, 5])       # its rim is bordered by enough of the surface
+    assert np.isnan(out.depth_m[45, 15])
+    assert out.confidence[45, 15] == 0.0
+    assert np.isfinite(out.depth_m[40, 10])      # its rim is bordered by enough of the surface
 
 
 def test_infinities_pass_through_and_block_fills_beside_them():
@@ -131,27 +123,21 @@ def test_confidence_min_drops_weakly_supported_fills():
     depth[20:24, 20:24] = np.nan
     # In its 5x5 window a corner of the gap sees 16 measurements (confidence 0.65), an edge pixel
     # 13 (0.54), an inner one 9 (< 12: never filled).
-    no_planes = lambda **cfg: Consensus(dataclasses.replace(EnhancerConfig(), **cfg), planes=False).enhance(
-        DepthFrame(t_s=0.0, depth_m=depth, intrinsics=INTR))
-    loose, strict = no_planes(), no_planes(confidence_min=0.6)
+    loose, strict = run(depth), run(depth, confidence_min=0.6)
     gap_loose, gap_strict = loose.depth_m[20:24, 20:24], strict.depth_m[20:24, 20:24]
     assert np.isfinite(gap_loose).sum() == 12 and np.isnan(gap_loose[1:3, 1:3]).all()
     assert np.isfinite(gap_strict).sum() == 4 and np.isfinite(gap_strict[[0, 0, 3, 3], [0, 3, 0, 3]]).all()
     assert loose.confidence[20, 20] == pytest.approx(0.5 + 0.5 * 4 / 13)
 
 
-def test_near_a_depth_edge_only_a_plane_fills():
+def test_holes_near_a_depth_edge_stay_unknown():
     depth = np.full((H, W), 6.0, np.float32)
     depth[:, 60:] = 2.0                          # a foreground object
     depth[30, 45] = np.nan                       # 15 px from its edge: where fattening and mismatches sit
     depth[30, 10] = np.nan                       # 50 px from it
-    depth[30, 57] = np.nan                       # 3 px from it
-    out = run_with(depth, planes=False)
-    assert np.isnan(out.depth_m[30, 45]) and out.confidence[30, 45] == 0.0   # the 5x5 rule: no
-    assert out.depth_m[30, 10] == pytest.approx(6.0)
     out = run(depth)
-    assert out.depth_m[30, 45] == pytest.approx(6.0)   # its 15x15 px are all one plane
-    assert np.isnan(out.depth_m[30, 57])               # across the edge: two surfaces, no plane
+    assert np.isnan(out.depth_m[30, 45]) and out.confidence[30, 45] == 0.0
+    assert out.depth_m[30, 10] == pytest.approx(6.0)
 
 
 def test_at_range_the_fill_tolerance_is_the_matchers_disparity_noise():
@@ -163,10 +149,9 @@ def test_at_range_the_fill_tolerance_is_the_matchers_disparity_noise():
     depth[30, 45] = np.nan
     out = run(depth)
     assert 14.0 <= out.depth_m[30, 45] <= 16.0
-    no_px = Consensus(EnhancerConfig(), fill_spread_px=0.0, planes=False).enhance(
+    no_px = Consensus(EnhancerConfig(), fill_spread_px=0.0).enhance(
         DepthFrame(t_s=0.0, depth_m=depth, intrinsics=INTR))
     assert np.isnan(no_px.depth_m[30, 45])         # 3 % in inverse depth alone: too strict at range
-    # without a baseline neither the 5x5 rule nor the plane fill (0.25 px RMS) has its pixel tolerance
     blind = Consensus(EnhancerConfig()).enhance(
         DepthFrame(t_s=0.0, depth_m=depth, intrinsics=dataclasses.replace(INTR, baseline_m=0.0)))
     assert np.isnan(blind.depth_m[30, 45])         # no baseline, no disparity: the relative tests only
@@ -211,53 +196,3 @@ def test_invariants_on_random_frames_of_any_size():
             assert ((out.confidence >= 0) & (out.confidence <= 1)).all()
             if not guard:
                 assert (out.depth_m[measured] <= depth[measured]).all()
-
-
-def _oblique_wall() -> np.ndarray:
-    """A wall seen obliquely, 2 m at the left edge to 6 m at the right: affine in inverse depth."""
-    q = 0.5 + (1 / 6 - 0.5) * np.arange(W, dtype=np.float64) / (W - 1)
-    return np.tile(1.0 / q, (H, 1)).astype(np.float32)
-
-
-def test_a_hole_inside_one_plane_takes_the_planes_value():
-    depth = _oblique_wall()
-    truth = depth.copy()
-    depth[26:35, 36:45] = np.nan                 # 9x9: beyond the 5x5 rule's reach at its centre
-    out = run(depth)
-    hole = np.isnan(depth)
-    assert np.isfinite(out.depth_m[hole]).all()
-    assert np.allclose(out.depth_m[hole], truth[hole], rtol=1e-4)   # the plane, not the nearest value
-    assert ((out.confidence[hole] >= 0.5) & (out.confidence[hole] <= 0.75)).all()
-    assert np.isnan(run_with(depth, planes=False).depth_m[30, 40])
-    # Without the sector guard a plane could reach a sector the camera did not see: no plane fills.
-    assert np.isnan(run(depth, guard=False).depth_m[30, 40])
-
-
-def test_planes_are_not_fitted_across_an_edge_nor_past_the_data_nor_beside_too_far():
-    step = np.full((H, W), 2.0, np.float32)
-    step[:, 40:] = 6.0                           # 6 px and 2 px of disparity
-    step[26:35, 36:45] = np.nan                  # straddles the edge: two surfaces, no plane
-    out = run(step)
-    assert np.isnan(out.depth_m[26:35, 36:45]).all()
-    wall = _oblique_wall()
-    wall[:30] = np.nan                           # the wall's top edge: nothing measured above row 30
-    out = run(wall)
-    assert np.isnan(out.depth_m[:30]).all()      # interpolation only, never extrapolation
-    wall = _oblique_wall()
-    wall[26:35, 36:45] = np.nan
-    wall[25, 40] = np.inf                        # "too far" in the window: the plane's support is in doubt
-    out = run(wall)
-    assert np.isnan(out.depth_m[30, 40]) and out.depth_m[25, 40] == np.inf
-    assert np.isfinite(run_with(wall, planes=True).depth_m[33, 20:30]).all()   # elsewhere unaffected
-
-
-def test_plane_fills_keep_to_the_matchers_noise():
-    # Noise of 0.1 px of disparity on the oblique wall: within 0.25 px RMS, the hole is filled; 1 px:
-    # not one surface at the matcher's scale, the hole stays unknown.
-    rng = np.random.default_rng(3)
-    fb = INTR.fx * INTR.baseline_m
-    for noise_px, filled in ((0.1, True), (1.0, False)):
-        disp = fb / _oblique_wall() + rng.normal(0, noise_px, (H, W))
-        depth = (fb / disp).astype(np.float32)
-        depth[26:35, 36:45] = np.nan
-        assert np.isfinite(run(depth).depth_m[30, 40]) == filled

@@ -13,9 +13,8 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
 - ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
                   both images (so left/right correspondence is kept), then SGBM again.
 - ``consensus``   each measurement averaged with the neighbours within 10 % of it (outliers left as
-                  measured); a hole filled where its 5x5 neighbourhood is measured and flat and no
-                  depth edge is near, with the nearest value there, or, with the sector guard on,
-                  where its 15x15 px are one plane in inverse depth, with the plane's value.
+                  measured), and a hole filled only where its 5x5 neighbourhood is measured and flat
+                  and no depth edge is near, with the nearest value there.
 """
 
 from __future__ import annotations
@@ -262,115 +261,8 @@ class Photometric:
         return finish(frame, depth, ok.astype(np.float32), self.cfg)
 
 
-def plane_fills(q: np.ndarray, q_near: np.ndarray, q_far: np.ndarray, measured: np.ndarray, blocked: np.ndarray,
-                todo: np.ndarray, fb: float, cell_px: int = 5, window_cells: int = 3, res_rel: float = 0.02, res_px: float = 0.25,
-                balance: float = 0.15, min_share: float = 0.05, min_n: int = 8
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Fill ``todo`` pixels from local planes in inverse depth, fitted per cell of ``cell_px`` px.
-
-    q (float32 HxW) is inverse depth with holes 0; ``q_near`` and ``q_far`` are the largest and smallest
-    measured q in the window around each pixel (a 15x15 dilation and erosion); ``measured``,
-    ``blocked`` (too close / too far) and ``todo`` are uint8 0/255 masks. For each cell, q ~ a + b x +
-    c y is fitted by least squares to the measurements of the ``window_cells`` x ``window_cells``
-    cells around it (3 x 5 px: the 15x15 px around the cell's centre), and kept only where it
-    describes one surface:
-    - an RMS residual within ``res_rel`` of a, or ``res_px`` of disparity (fb = fx * baseline): the
-      matcher's sub-pixel noise;
-    - the measurements spread around the centre (their centroid within ``balance`` of the window's
-      width), so a plane is interpolated, never extrapolated past the edge of the data;
-    - at least ``min_share`` of the window's pixels measured, and ``min_n``;
-    - its value within the window's measured range, and no blocked pixel in the window.
-    A plane in space is affine in inverse depth, so on a floor, a road or a wall seen obliquely the
-    fit is exact where a nearest-value fill is not. The moments are summed per cell (1/25 of the
-    pixels) and taken in float64 about the image origin, then moved to each window's centre.
-
-    Returns (ys, xs, q, support): the pixels filled, the plane's q there, and the share of the
-    window measured.
-    """
-    h, w = q.shape
-    s, k = cell_px, window_cells
-    gh, gw = -(-h // s), -(-w // s)
-    ph, pw = gh * s - h, gw * s - w
-    if ph or pw:                                 # whole cells: pad with holes
-        pad = lambda img, v: cv2.copyMakeBorder(img, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=v)
-        q, q_near, q_far = pad(q, 0.0), pad(q_near, 0.0), pad(q_far, math.inf)
-        measured, blocked, todo_cells = pad(measured, 0), pad(blocked, 0), pad(todo, 0)
-    else:
-        todo_cells = todo
-    off = np.arange(s, dtype=np.float32) - np.float32((s - 1) / 2.0)     # offsets from the cell centre
-    pw2 = np.stack([np.ones(s, np.float32), off, off * off], axis=1)    # (s, 3): 1, u, u^2
-    def cell_sums(img: np.ndarray, n: int) -> np.ndarray:
-        """(gh, l, gw, j): per cell, the sum of img * v^l * u^j, l, j < n (along x, then along y)."""
-        rows = (img.reshape(gh * s * gw, s) @ pw2[:, :n]).reshape(gh, s, gw * n)
-        return np.matmul(pw2[:, :n].T[None], rows).reshape(gh, n, gw, n)
-    m = cell_sums(measured.astype(np.float32), 3) * np.float32(1.0 / 255.0)
-    qm = cell_sums(q, 2)
-    qq = cell_sums(q * q, 1)
-    xc = np.arange(gw, dtype=np.float64)[None, :] * s + (s - 1) / 2.0       # cell centres, absolute
-    yc = np.arange(gh, dtype=np.float64)[:, None] * s + (s - 1) / 2.0
-    box = lambda g: cv2.boxFilter(g, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    N = m[:, 0, :, 0].astype(np.float64)
-    side = k * s
-    # Only cells with a hole to fill, enough support and nothing blocked are fitted.
-    has_todo = cv2.resize(todo_cells, (gw, gh), interpolation=cv2.INTER_AREA)
-    c0 = slice(s // 2, None, s)                  # the cell centres: extremes over the window around them
-    n_win = box(N)
-    cand = (has_todo > 0) & (n_win >= max(min_n, min_share * side * side))
-    cand &= cv2.dilate(blocked, np.ones((side, side), np.uint8))[c0, c0] == 0
-    cy, cx = np.nonzero(cand)
-    empty = np.zeros(0, np.intp)
-    if not len(cy):
-        return empty, empty, np.zeros(0, np.float32), np.zeros(0, np.float32)
-    U, V, UU, VV, UV = (m[:, l, :, j].astype(np.float64) for l, j in ((0, 1), (1, 0), (0, 2), (2, 0), (1, 1)))
-    Q, QU, QV = (qm[:, l, :, j].astype(np.float64) for l, j in ((0, 0), (0, 1), (1, 0)))
-    # Moments about the image origin (parallel-axis shift of each cell's own), summed over the window,
-    # read at the candidates, then moved to the window's centre.
-    at = lambda g: box(g)[cy, cx]
-    n = n_win[cy, cx]
-    sx, sy = at(U + xc * N), at(V + yc * N)
-    sxx, syy = at(UU + 2 * xc * U + xc * xc * N), at(VV + 2 * yc * V + yc * yc * N)
-    sxy = at(UV + xc * V + yc * U + xc * yc * N)
-    sq, sqx, sqy, sqq = at(Q), at(QU + xc * Q), at(QV + yc * Q), at(qq[:, 0, :, 0].astype(np.float64))
-    x0, y0 = xc[0, cx], yc[cy, 0]
-    sxx = sxx - 2 * x0 * sx + x0 * x0 * n
-    syy = syy - 2 * y0 * sy + y0 * y0 * n
-    sxy = sxy - x0 * sy - y0 * sx + x0 * y0 * n
-    sx, sy = sx - x0 * n, sy - y0 * n
-    sqx, sqy = sqx - x0 * sq, sqy - y0 * sq
-    c00, c01, c02 = sxx * syy - sxy * sxy, sy * sxy - sx * syy, sx * sxy - sy * sxx   # cofactors
-    c11, c12, c22 = n * syy - sy * sy, sx * sy - n * sxy, n * sxx - sx * sx
-    det = n * c00 + sx * c01 + sy * c02
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = (c00 * sq + c01 * sqx + c02 * sqy) / det
-        b = (c01 * sq + c11 * sqx + c12 * sqy) / det
-        c = (c02 * sq + c12 * sqx + c22 * sqy) / det
-        rms = np.sqrt(np.maximum(sqq - (a * sq + b * sqx + c * sqy), 0.0) / n)
-        half = balance * side * n
-        ok = ((det > 1e-9 * n ** 3) & (a > 0) & ((rms <= res_rel * a) | (rms <= (res_px / fb if fb > 0 else 0.0)))
-              & (np.abs(sx) <= half) & (np.abs(sy) <= half))
-    ok &= (a <= q_near[c0, c0][cy, cx] * 1.001) & (a >= q_far[c0, c0][cy, cx] * 0.999)   # (rounding on a flat)
-    cy, cx, a, b, c, n = cy[ok], cx[ok], a[ok], b[ok], c[ok], n[ok]
-    x0, y0 = xc[0, cx], yc[cy, 0]
-    if not len(cy):
-        return empty, empty, np.zeros(0, np.float32), np.zeros(0, np.float32)
-    # To pixels: the todo pixels of the kept cells, each with its cell's plane.
-    idx = np.full((gh, gw), -1, np.int32)
-    idx[cy, cx] = np.arange(len(cy), dtype=np.int32)
-    ok_px = cv2.resize((idx >= 0).astype(np.uint8) * np.uint8(255), (gw * s, gh * s), interpolation=cv2.INTER_NEAREST)
-    pts = cv2.findNonZero(cv2.bitwise_and(np.ascontiguousarray(ok_px[:h, :w]), todo))
-    if pts is None:
-        return empty, empty, np.zeros(0, np.float32), np.zeros(0, np.float32)
-    pts = pts.reshape(-1, 2)
-    xs, ys = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
-    j = idx[ys // s, xs // s]
-    val = (a[j] + b[j] * (xs - x0[j]) + c[j] * (ys - y0[j])).astype(np.float32)
-    share = (n[j] / (side * side)).astype(np.float32)
-    good = val > 0
-    return ys[good], xs[good], val[good], share[good]
-
-
 class Consensus:
-    """``consensus``: smooth what agrees, fill only what is surrounded by one surface.
+    """``consensus``: smooth what agrees, fill only what is surrounded and away from depth edges.
 
     1. Each measurement takes the mean, in inverse depth, of the measurements of its 15x15 px that
        lie within ``rel`` of its own value: all of them where the whole window agrees (a box filter),
@@ -389,13 +281,7 @@ class Consensus:
        more than ``edge_spread`` and ``edge_spread_px``), where the low-light matcher's gross
        errors sit: foreground fattened over the background, a repeated pattern matched at the
        wrong period.
-    3. With the sector guard on (and ``planes``), a hole whose 15x15 px are one plane in inverse depth
-       (a floor, a road, a wall seen obliquely: a plane is affine in 1/Z) takes the local plane's
-       value, by least squares, where the fit leaves only the matcher's noise and the measurements
-       surround the hole (``plane_fills``). It replaces the 5x5 rule's nearest value there, which on
-       a slope is off by up to 2 px of slope, and reaches holes the 5x5 rule does not. Confidence
-       0.5 (5 % of the 15x15 px measured) to 0.75 (half or more).
-    Parameters were chosen on the training scenes and the `park` validation scene (docs/models.md).
+    Parameters were chosen on the training scenes (docs/models.md).
     """
 
     name = "consensus"
@@ -405,7 +291,7 @@ class Consensus:
 
     def __init__(self, cfg: EnhancerConfig | None = None, rel: float = 0.10, fill_min: int = 12,
                  fill_spread: float = 0.03, fill_spread_px: float = 0.5, edge_spread: float = 0.15,
-                 edge_spread_px: float = 2.0, planes: bool = True) -> None:
+                 edge_spread_px: float = 2.0) -> None:
         self.cfg = cfg or EnhancerConfig()
         self.rel = rel
         self.fill_min = fill_min
@@ -413,19 +299,16 @@ class Consensus:
         self.edge_spread = edge_spread
         self.fill_spread_px = fill_spread_px
         self.edge_spread_px = edge_spread_px
-        self.planes = planes
-        self._consts: dict[float, np.ndarray] = {}
+        self._one: np.ndarray | None = None
         self._offsets: tuple[int, np.ndarray] | None = None      # (padded width, flat offsets)
 
     def reset(self) -> None:
         pass
 
-    def _full(self, value: float, shape) -> np.ndarray:
-        """A cached constant image (copyTo's source for a constant)."""
-        img = self._consts.get(value)
-        if img is None or img.shape != shape:
-            img = self._consts[value] = np.full(shape, value, np.float32)
-        return img
+    def _ones(self, shape) -> np.ndarray:
+        if self._one is None or self._one.shape != shape:
+            self._one = np.ones(shape, np.float32)
+        return self._one
 
     def _flat_offsets(self, width_padded: int) -> np.ndarray:
         """Flat-index offsets, in a padded image of this width, of the neighbours the mean reads: the
@@ -456,26 +339,6 @@ class Consensus:
         if nearer_only:
             mean = np.maximum(mean, qc)
         return mean, cnt > 0
-
-    def _near_edge(self, ys: np.ndarray, xs: np.ndarray, q_hi: np.ndarray, q_lo: np.ndarray, fb: float) -> np.ndarray:
-        """Which of the pixels (ys, xs) have a depth edge within EDGE_PX // 2: the measurements of the
-        EDGE_PX x EDGE_PX px around spread by more than edge_spread and edge_spread_px. From nine of
-        the 15x15 extremes (q_hi, q_lo) 13 px apart: exact, as a 15x15 window clipped back into the
-        image still covers the 41x41 window's part inside it."""
-        h, w = q_hi.shape
-        step = (self.EDGE_PX - (2 * self.SMOOTH_HALF_PX + 1)) // 2
-        near = np.zeros(len(ys), np.float32)
-        far = np.full(len(ys), np.inf, np.float32)
-        cols = [np.clip(xs + dx, 0, w - 1) for dx in (-step, 0, step)]
-        for dy in (-step, 0, step):
-            yy = np.clip(ys + dy, 0, h - 1)
-            for xx in cols:
-                np.maximum(near, q_hi[yy, xx], out=near)
-                np.minimum(far, q_lo[yy, xx], out=far)
-        no_edge = far * np.float32(1.0 + self.edge_spread) >= near
-        if self.edge_spread_px > 0 and fb > 0:
-            no_edge |= far >= near - np.float32(self.edge_spread_px / fb)
-        return ~no_edge
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
         d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
@@ -534,11 +397,26 @@ class Consensus:
             cv2.bitwise_or(flat, cv2.compare(q_far, q_near - np.float32(self.fill_spread_px / fb), cv2.CMP_GE), dst=flat)
         cv2.bitwise_and(fill, flat, dst=fill)
         cv2.bitwise_and(fill, cv2.compare(d, d, cv2.CMP_NE), dst=fill)        # only NaN holes
-        # ... and none near a depth edge (only the candidates are tested).
+        # ... and none near a depth edge: the measurements of the 41x41 px around within edge_spread.
+        # Only the candidates are tested, each from nine 15x15 extremes 13 px apart (exact: a 15x15
+        # window clipped back into the image still covers the 41x41 window's part inside it).
         cand = cv2.findNonZero(fill)
         if cand is not None:
             pts = cand.reshape(-1, 2)
-            off = pts[self._near_edge(pts[:, 1], pts[:, 0], q_hi, q_lo, fb)]
+            h, w = shape
+            step = (self.EDGE_PX - k[0]) // 2
+            near = np.zeros(len(pts), np.float32)
+            far = np.full(len(pts), np.inf, np.float32)
+            cols = [np.clip(pts[:, 0] + dx, 0, w - 1) for dx in (-step, 0, step)]
+            for dy in (-step, 0, step):
+                yy = np.clip(pts[:, 1] + dy, 0, h - 1)
+                for xx in cols:
+                    np.maximum(near, q_hi[yy, xx], out=near)
+                    np.minimum(far, q_lo[yy, xx], out=far)
+            no_edge = far * np.float32(1.0 + self.edge_spread) >= near
+            if self.edge_spread_px > 0 and fb > 0:
+                no_edge |= far >= near - np.float32(self.edge_spread_px / fb)
+            off = pts[~no_edge]
             fill[off[:, 1], off[:, 0]] = 0
         cv2.copyTo(q_near, fill, out_q)
         # Confidence: 1 measured, 0.5 (fill_min neighbours) .. 1 (all 25) for a fill.
@@ -548,24 +426,8 @@ class Consensus:
         cv2.bitwise_and(fill, cv2.compare(fill_conf, float(self.cfg.confidence_min), cv2.CMP_GE), dst=fill)
         conf = np.zeros(shape, np.float32)
         cv2.copyTo(fill_conf, fill, conf)
-        # 3. Holes inside one plane (a floor, a road, a wall seen obliquely) take the local plane's
-        # value: beyond the 5x5 rule's reach, and in place of its nearest value, which on a slope is
-        # up to 2 px of the slope off. Only with the sector guard on: a plane can reach a sector the
-        # camera did not observe, and only the guard then keeps that sector unknown.
-        if self.cfg.guard and self.planes:
-            todo = cv2.compare(d, d, cv2.CMP_NE)                                  # NaN holes
-            blocked = cv2.bitwise_or(cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ),
-                                     cv2.compare(d, 0.0, cv2.CMP_LE))
-            ys, xs, val, share = plane_fills(q, q_hi, q_lo, mu8, blocked, todo, fb)
-            # 0.5 with the least support (5 % of the 15x15 px measured) .. 0.75 with half or more
-            pconf = np.float32(0.5) + np.float32(0.25) * np.clip((share - 0.05) / 0.45, 0.0, 1.0)
-            sure = pconf >= self.cfg.confidence_min
-            ys, xs = ys[sure], xs[sure]
-            out_q[ys, xs] = val[sure]
-            conf[ys, xs] = pconf[sure]
-            fill[ys, xs] = 255
         inf = cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ)
-        cv2.copyTo(self._full(1.0, shape), cv2.bitwise_or(mu8, inf), conf)
+        cv2.copyTo(self._ones(shape), cv2.bitwise_or(mu8, inf), conf)
         with np.errstate(divide="ignore"):
             r = np.float32(1.0) / out_q
         depth = np.full(shape, np.nan, np.float32)
