@@ -289,7 +289,7 @@ def builtin_names() -> list[str]:
 
 
 def get_scene(name_or_path: str) -> Scene:
-    """A built-in scene by name (room, corridor, yard, screen, wall) or a scene file path."""
+    """A built-in scene by name (room, corridor, yard, park, screen) or a scene file path."""
     p = SCENE_DIR / f"{name_or_path}.toml"
     if p.exists():
         return load_scene(p)
