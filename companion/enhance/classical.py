@@ -8,8 +8,9 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
 - ``fill-guided`` hole filling by normalised convolution at growing scales, then a joint bilateral
                   filter in inverse depth whose range weights come from the grey image (edge-aware),
                   with outliers against the local median removed first.
-- ``temporal``    per-pixel median over the last N frames (inverse depth); a measurement far from
-                  that median is replaced by it; reset on a size change, a time jump or ``reset()``.
+- ``temporal``    a per-pixel running mean over up to N frames (inverse depth) of the measurements
+                  that agree with it; one that disagrees replaces it at once; short holes bridged;
+                  reset on a size change, a time jump or ``reset()``.
 - ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
                   both images (so left/right correspondence is kept), then SGBM again.
 - ``consensus``   each measurement averaged with the neighbours within 10 % of it (outliers left as
