@@ -135,12 +135,12 @@ def _software_version() -> dict:
     except ImportError:  # pragma: no cover - pymavlink is a dependency
         pass
     out["numpy"] = np.__version__
-    out["git"] = _git_commit(Path(__file__).resolve().parent.parent)
+    out["git"] = git_commit()
     return out
 
 
-def _git_commit(root: Path) -> str | None:
-    """The checked-out commit, read from .git directly (no subprocess; absent on installs)."""
+def git_commit(root: Path = Path(__file__).resolve().parent.parent) -> str | None:
+    """The checked-out commit of this code, read from .git directly (no subprocess; None on installs)."""
     try:
         head = (root / ".git" / "HEAD").read_text().strip()
         if not head.startswith("ref: "):

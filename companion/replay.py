@@ -36,7 +36,7 @@ from typing import Any, Callable
 
 from .config import Config, config_from_dict
 from .errors import ConfigError, LogError
-from .recorder import (FRAMES_DIR, PIPELINE_NAME, dumps, load_frame_arrays, model_identity, read_jsonl,
+from .recorder import (FRAMES_DIR, PIPELINE_NAME, dumps, git_commit, load_frame_arrays, model_identity, read_jsonl,
                        read_run_info, rebuild_attitude, rebuild_frame, rebuild_range)
 
 REFERENCE_NAME = "reference.json"
@@ -335,6 +335,10 @@ def _replay(run_dir, info, cfg, records, frames, frame_recs, start, skipped, war
         warnings.append(f"the model differs from the recorded one ({recorded_model.get('resolved')} "
                         f"{str(recorded_model.get('sha256'))[:12]} then, {now_model.get('resolved')} "
                         f"{str(now_model.get('sha256'))[:12]} now): differences are expected")
+    then_git, now_git = (info.get("version") or {}).get("git"), git_commit()
+    if then_git and now_git and then_git != now_git:     # unknown on installs: nothing to compare
+        warnings.append(f"recorded with commit {then_git[:12]}, replayed with {now_git[:12]}: a change of the "
+                        f"code since (an enhancer's, the geometry's) may change the messages")
     return ReplayResult(run_dir, outputs, recorded, outputs_t, start, replayed, skipped, holes, warnings, now_model,
                         recorder.path if recorder is not None else None)
 

@@ -274,3 +274,18 @@ def test_a_run_with_the_default_enhancer_replays_the_one_it_ran():
     assert recorded_config(named, Path(".")).enhancer.name == "ours"
     unknown = {"config": {"enhancer": {"name": "default"}}}                 # no model record: as configured
     assert recorded_config(unknown, Path(".")).enhancer.name == "default"
+
+
+def test_a_run_recorded_at_another_commit_says_so(recorded, tmp_path):
+    """Replay runs today's code: a run recorded at another commit is replayed, with a warning naming both
+    commits (the messages may differ for that reason alone)."""
+    from companion.recorder import git_commit
+    run = _copy(recorded, tmp_path)
+    info = json.loads((run / "run.json").read_text())
+    assert info["version"]["git"] == git_commit() is not None     # recorded by this code: no warning
+    info["version"]["git"] = "0123456789abcdef0123456789abcdef01234567"
+    (run / "run.json").write_text(json.dumps(info))
+    result = replay_run(run)
+    assert any(w.startswith("recorded with commit 0123456789ab, replayed with " + git_commit()[:12])
+               for w in result.warnings)
+    assert result.outputs == result.recorded      # the same code underneath: the messages still agree
