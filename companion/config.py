@@ -39,6 +39,9 @@ class LinkConfig:
     heartbeat_hz: float = setting(1.0, "HEARTBEAT rate from its own timer", lo=0.5, hi=10.0)
     attitude_hz: float = setting(50.0, "ATTITUDE rate requested with MAV_CMD_SET_MESSAGE_INTERVAL",
                                  lo=1.0, hi=200.0)
+    velocity_hz: float = setting(10.0, "LOCAL_POSITION_NED rate requested: its velocity tells the enhancer "
+                                       "when the vehicle is still (enhancer.hover); 0 = do not ask",
+                                 lo=0.0, hi=100.0)
     link_timeout_s: float = setting(3.0, "autopilot heartbeat age after which the link counts as lost",
                                     lo=0.5, hi=30.0)
     signing_key_file: str = setting("", "MAVLink 2 signing key file (32 bytes or 64 hex chars, mode 0600); "
@@ -129,6 +132,11 @@ class EnhancerConfig:
     backend: str = setting("auto", "learned-model inference: auto = the fastest that matches fp32 within 1 cm "
                                    "(measured at start-up); eager, folded or mixed to force one "
                                    "(docs/performance.md)", choices=("auto", "eager", "folded", "mixed"))
+    hover: bool = setting(True, "while the vehicle is known still (enhancer.still_speed_mps, still_rate_dps), "
+                                "consensus first averages each pixel over the last temporal_frames frames; "
+                                "unknown motion is never still (docs/models.md, 'Hover')")
+    still_speed_mps: float = setting(0.2, "fastest LOCAL_POSITION_NED speed that counts as still", lo=0.0, hi=2.0)
+    still_rate_dps: float = setting(3.0, "fastest ATTITUDE body rate that counts as still", lo=0.0, hi=30.0)
     guard: bool = setting(True, "the enhanced depth's obstacle distances may only bring nearer a sector the "
                                 "camera's own depth observes; a sector it does not observe stays unknown; "
                                 "off, consensus smooths only nearer (docs/models.md, 'The sector guard')")

@@ -83,6 +83,7 @@ class Stats:
 
     frames: int = 0
     frames_refused: int = 0
+    frames_still: int = 0           # the vehicle known still: the enhancer averaged over frames
     obstacle_sent: int = 0
     unknown_sent: int = 0
     range_sent: int = 0
@@ -212,6 +213,7 @@ class Daemon:
             self.stats.stage_ms = result.timings_ms
             self.stats.last_fusion, self.stats.last_scale = result.fusion_state, result.scale
             self.stats.last_fusion_acquiring = result.fusion_acquiring
+            self.stats.frames_still += result.still
             if result.obstacle is not None:
                 if self.pipeline.layout_kind == "fov" and (
                         autopilot != "ardupilot" or self.link.status().autopilot != "ardupilot"):
@@ -325,6 +327,7 @@ class Daemon:
         lat = np.array(self.stats.latencies_ms) if self.stats.latencies_ms else np.array([np.nan])
         return {
             "frames": self.stats.frames, "frames_refused": self.stats.frames_refused,
+            "frames_still": self.stats.frames_still,
             "frames_dropped": self._mailbox.dropped,
             "obstacle_distance_sent": self.stats.obstacle_sent, "unknown_sent": self.stats.unknown_sent,
             "distance_sensor_sent": self.stats.range_sent,

@@ -28,6 +28,7 @@ Metrics (all pooled over pixels / sectors of every frame):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -258,6 +259,12 @@ def _sectors(depth_m: np.ndarray, intr, layout_cache: dict):
     return obstacle_distances_cm(depth_m, intr, Mount(), 0.0, 0.0, layout_cache[key], cfg), cfg.max_distance_cm
 
 
+def _as_hovering(frame, cfg):
+    """Every sequence here is a static camera: what the pipeline tells the enhancer of a vehicle known
+    still (``DepthFrame.still``), unless ``--moving`` (``enhancer.hover`` off)."""
+    return dataclasses.replace(frame, still=True) if cfg.hover else frame
+
+
 def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str = "all", frames: int = 3,
              seed: int = 0, screen_frames: int = 150, sim_views: int = 4, cfg=None, plots: Path | None = None,
              log=print) -> list[dict]:
@@ -277,12 +284,13 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
             for e in enhancers:
                 e.reset()
             for j, sample in enumerate(seq):
+                frame = _as_hovering(sample.frame, cfg)
                 true_cm, max_cm = _sectors(sample.gt_depth_m, sample.frame.intrinsics, layouts)
                 camera_cm = _sectors(sample.frame.depth_m, sample.frame.intrinsics, layouts)[0] if cfg.guard else None
                 outs = []
                 for e, sc in zip(enhancers, scores):
                     t0 = time.perf_counter()
-                    out = e.enhance(sample.frame)
+                    out = e.enhance(frame)
                     sc.seconds += time.perf_counter() - t0
                     sc.frames += 1
                     band_metrics(out.depth_m, sample.gt_depth_m, sc.bands)
@@ -303,6 +311,7 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
             for sc in scores:
                 sc.screen[d] = ScreenSums()
             for frame in gen:
+                frame = _as_hovering(frame, cfg)
                 for e, sc in zip(enhancers, scores):
                     sc.screen[d].add(window_mean(e.enhance(frame).depth_m, row, col))
     results = [s.result() for s in scores]
@@ -459,6 +468,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="score each enhancer's own sector distances, without the sector guard the daemon "
                         "applies (enhancer.guard = false, as the daemon would run: consensus then smooths "
                         "only nearer)")
+    p.add_argument("--moving", action="store_true",
+                   help="score as in flight: the enhancers are not told the (static) camera is still, so "
+                        "consensus does not average over frames (enhancer.hover = false)")
     p.add_argument("--json", default=None, metavar="OUT")
     p.add_argument("--plots", default=None, metavar="DIR")
     p.add_argument("--from-json", default=None, metavar="FILE",
@@ -482,7 +494,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
     if args.light < 0 or not math.isfinite(args.light):
         raise ConfigError(f"--light {args.light}: must be a finite number of lux >= 0")
-    cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir, guard=not args.no_guard)
+    cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir, guard=not args.no_guard,
+                         hover=not getattr(args, "moving", False))
     if args.from_json:
         try:
             blob = json.loads(Path(args.from_json).read_text())
@@ -543,7 +556,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_args(args) -> dict:
     return {k: getattr(args, k) for k in ("light", "seed", "frames", "split", "screen_frames", "sim_views",
-                                          "weights_dir", "no_guard")}
+                                          "weights_dir", "no_guard", "moving")}
 
 
 def _command() -> str:
@@ -598,7 +611,12 @@ def results_markdown(args, sections, cmd: str = "") -> str:
            f"- illumination: {args.light:g} lux (the simulator's sensor model, sitl/lowlight.py; one shared "
            f"auto exposure per pair), seed {args.seed}",
            f"- `default` is `{default}` (chosen on training/validation data only, models/manifest.json)",
-           f"- Middlebury: {args.frames} exposures per scene, fed as a static sequence; native resolution "
+           f"- Middlebury: {args.frames} exposures per scene, fed as a static sequence; "
+           + ("enhancers not told the camera is still (`--moving`: `consensus` without its hover stage); "
+              if getattr(args, "moving", False) else
+              "the camera known still, as a hovering vehicle's (`DepthFrame.still`: `consensus` averages over "
+              "frames, `enhancer.hover`; the simulated views are single frames); ")
+           + "native resolution "
            "and each scene's own calibration; split "
            f"`{args.split}` (the test scenes are Motorcycle, MotorcycleE, Piano, PianoL, Vintage — never "
            "trained or tuned on)",

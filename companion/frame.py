@@ -78,11 +78,14 @@ class DepthFrame:
     left_grey: np.ndarray | None = None   # uint8 HxW, rectified
     right_grey: np.ndarray | None = None  # uint8 HxW, rectified
     confidence: np.ndarray | None = None
+    # Set by the pipeline, never by a source: the vehicle was known to be still at capture
+    # (Pipeline.is_still), so an enhancer may average over frames. False = moving or unknown.
+    still: bool = False
 
     def with_depth(self, depth_m: np.ndarray, confidence: np.ndarray | None = None) -> "DepthFrame":
         return DepthFrame(self.t_s, depth_m, self.intrinsics, self.mount, self.source, self.seq,
                           self.left_grey, self.right_grey,
-                          confidence if confidence is not None else self.confidence)
+                          confidence if confidence is not None else self.confidence, self.still)
 
 
 @dataclass(frozen=True)
@@ -106,12 +109,16 @@ class RangeSample:
 
 @dataclass(frozen=True)
 class Attitude:
-    """Vehicle attitude at ``t_s`` (companion monotonic clock), radians."""
+    """Vehicle attitude at ``t_s`` (companion monotonic clock), radians; and, where the autopilot
+    reports them, how fast the vehicle turns (ATTITUDE's body rates) and moves (LOCAL_POSITION_NED's
+    velocity). None = not reported: never read as "still"."""
 
     t_s: float
     roll_rad: float
     pitch_rad: float
     yaw_rad: float = 0.0
+    rate_rad_s: float | None = None     # |(rollspeed, pitchspeed, yawspeed)|
+    speed_mps: float | None = None      # |(vx, vy, vz)|
 
 
 # --- rotations: the conventions above, in one place ------------------------------------------

@@ -3,7 +3,7 @@
 ``MavlinkLink(cfg, clock, tap)`` opens a connection string exactly as
 pymavlink users write it, speaks MAVLink 2 only, sends HEARTBEAT from its
 own timer and tracks what the autopilot tells us (heartbeat, ATTITUDE,
-SYSTEM_TIME, TIMESYNC, DISTANCE_SENSOR).
+LOCAL_POSITION_NED's velocity, SYSTEM_TIME, TIMESYNC, DISTANCE_SENSOR).
 
 Connection strings (the pymavlink forms):
     /dev/ttyTHS0,921600    serial via pyserial (DEVICE,BAUD; a colon form is refused:
@@ -31,7 +31,7 @@ tools) then uses MAVLink 2 too.
 
 Timestamps: every received message is stamped with the companion's clock
 (``clock()``, monotonic seconds) at receipt. Messages that carry the
-autopilot's ``time_boot_ms`` (ATTITUDE, DISTANCE_SENSOR) are mapped onto the
+autopilot's ``time_boot_ms`` (ATTITUDE, LOCAL_POSITION_NED, DISTANCE_SENSOR) are mapped onto the
 companion clock as ``time_boot_ms / 1000 - timesync_offset_s`` once TIMESYNC
 has an estimate: this removes the queueing and scheduling jitter of the
 link, which receipt time minus half the round trip cannot. The mapped time
@@ -51,6 +51,7 @@ vehicle's only after the first has been silent for ``link_timeout_s``.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import collections
 import errno
 import math
@@ -88,6 +89,7 @@ _REJECTED_RETRY_S = 5.0
 _ECHO_MAX_AGE_S = 2.0
 _REBOOT_BACKSTEP_MS = 100    # time_boot_ms stepping back by more than this = the autopilot rebooted
 _HISTORY_S = 5.0
+_VELOCITY_WINDOW_S = 0.25    # a frame's speed: the fastest LOCAL_POSITION_NED within this of its time
 _BACKOFF_FIRST_S = 0.1
 _BACKOFF_MAX_S = 1.0         # reopening a port costs nothing; the autopilot is back within 1 s of it
 
@@ -371,6 +373,10 @@ class MavlinkLink:
         self._wanted: dict[int, _Pending] = {
             mavlink2.MAVLINK_MSG_ID_ATTITUDE: _Pending(cfg.attitude_hz),
             mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: _Pending(_SYSTEM_TIME_HZ)}
+        if cfg.velocity_hz > 0:
+            self._wanted[mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = _Pending(cfg.velocity_hz)
+        self._speeds: collections.deque[tuple[float, float]] = collections.deque(   # (t_s, speed_mps)
+            maxlen=max(16, int(_HISTORY_S * max(cfg.velocity_hz, 1.0) * 2)))
         self._subscribers: dict[str, list[Callable]] = collections.defaultdict(list)
         self._outstanding: tuple[int, float] | None = None   # (msg id, sent at) awaiting its ACK
         self._counters = collections.Counter()
@@ -491,19 +497,25 @@ class MavlinkLink:
         No extrapolation: after the newest sample the newest is held for at
         most ``max_gap_s``; before the oldest, or across a gap wider than
         2 * max_gap_s, None (the caller must not pretend to know).
+
+        Its body rate is the larger of the two samples' and its speed the
+        fastest LOCAL_POSITION_NED within 0.25 s of ``t_s``: None where the
+        autopilot sent none, so "still" is never guessed.
         """
         with self._state_lock:
             hist = list(self._history)
+            speeds = [v for t, v in self._speeds if abs(t - t_s) <= _VELOCITY_WINDOW_S]
+        speed = max(speeds) if speeds else None
         if not hist:
             return None
         times = [a.t_s for a in hist]
         i = bisect.bisect_left(times, t_s)
         if i == len(hist):
             last = hist[-1]
-            return Attitude(t_s, last.roll_rad, last.pitch_rad, last.yaw_rad) \
+            return Attitude(t_s, last.roll_rad, last.pitch_rad, last.yaw_rad, last.rate_rad_s, speed) \
                 if t_s - last.t_s <= max_gap_s else None
         if times[i] == t_s:
-            return hist[i]
+            return dataclasses.replace(hist[i], speed_mps=speed)
         if i == 0:
             return None
         a, b = hist[i - 1], hist[i]
@@ -512,8 +524,9 @@ class MavlinkLink:
         w = (t_s - a.t_s) / (b.t_s - a.t_s)
         dyaw = math.remainder(b.yaw_rad - a.yaw_rad, 2 * math.pi)
         yaw = math.remainder(a.yaw_rad + w * dyaw, 2 * math.pi)
+        rate = None if a.rate_rad_s is None or b.rate_rad_s is None else max(a.rate_rad_s, b.rate_rad_s)
         return Attitude(t_s, a.roll_rad + w * (b.roll_rad - a.roll_rad),
-                        a.pitch_rad + w * (b.pitch_rad - a.pitch_rad), yaw)
+                        a.pitch_rad + w * (b.pitch_rad - a.pitch_rad), yaw, rate, speed)
 
     def status(self) -> LinkStatus:
         now = self._clock()
@@ -787,9 +800,18 @@ class MavlinkLink:
             with self._state_lock:
                 if self._history and t_s <= self._history[-1].t_s:
                     t_s = self._history[-1].t_s + 1e-6  # keep the history ordered
-                self._history.append(Attitude(t_s, float(msg.roll), float(msg.pitch), float(msg.yaw)))
+                rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+                rate = math.sqrt(sum(v * v for v in rates)) if all(math.isfinite(v) for v in rates) else None
+                self._history.append(Attitude(t_s, float(msg.roll), float(msg.pitch), float(msg.yaw), rate))
                 self._st.last_attitude_rx_s = now
                 self._st.attitude_count += 1
+            return t_s
+        if mtype == "LOCAL_POSITION_NED":
+            v = (msg.vx, msg.vy, msg.vz)
+            t_s = self._map_boot_ms(msg.time_boot_ms, now)
+            if all(math.isfinite(x) for x in v):   # no estimate = no sample: never "still"
+                with self._state_lock:
+                    self._speeds.append((t_s, math.sqrt(sum(x * x for x in v))))
             return t_s
         if mtype == "SYSTEM_TIME":
             with self._state_lock:

@@ -25,6 +25,7 @@ re-sent as fresh.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from concurrent.futures import TimeoutError as FuturesTimeout
@@ -54,6 +55,17 @@ class FrameResult:
     scale: float = 1.0
     timings_ms: dict = field(default_factory=dict)
     fusion_acquiring: bool = False     # fused, but corrected only where nearer until confident
+    still: bool = False                # the vehicle was known still: the enhancer averaged over frames
+
+
+def is_still(attitude: Attitude | None, cfg) -> bool:
+    """Whether the vehicle is known to be still at capture (``cfg`` = EnhancerConfig): its speed
+    (LOCAL_POSITION_NED) and body rate (ATTITUDE) both reported and under ``still_speed_mps`` and
+    ``still_rate_dps``. Unknown is never still: averaging over frames while the camera moves would
+    put last frame's depth where the scene has moved on."""
+    return (cfg.hover and attitude is not None and attitude.speed_mps is not None
+            and attitude.rate_rad_s is not None and attitude.speed_mps <= cfg.still_speed_mps
+            and math.degrees(attitude.rate_rad_s) <= cfg.still_rate_dps)
 
 
 # A capture time this far after the processing time is a broken clock: accepted, it would keep
@@ -165,8 +177,9 @@ class Pipeline:
         t0 = time.perf_counter()
 
         camera_frame = frame
+        still = is_still(attitude, self.cfg.enhancer)
         if self.enhancer is not None:
-            frame = self.enhancer.enhance(frame)
+            frame = self.enhancer.enhance(dataclasses.replace(frame, still=still) if still else frame)
         t1 = time.perf_counter()
         timings["enhance"] = (t1 - t0) * 1e3
 
@@ -209,7 +222,7 @@ class Pipeline:
             self._last_sent_t_s = frame.t_s
             self._stale_announced = False
         timings["encode"] = (time.perf_counter() - t3) * 1e3
-        return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings, acquiring)
+        return FrameResult(frame.t_s, obstacle, distances, None, fusion_state, scale, timings, acquiring, still)
 
     def _camera_distances(self, camera_frame: DepthFrame, fused, without_ground: bool, roll: float, pitch: float,
                           layout) -> np.ndarray:

@@ -196,3 +196,61 @@ def test_invariants_on_random_frames_of_any_size():
             assert ((out.confidence >= 0) & (out.confidence <= 1)).all()
             if not guard:
                 assert (out.depth_m[measured] <= depth[measured]).all()
+
+
+# --- the hover stage (enhancer.hover): temporal first, only while the vehicle is known still -----------
+
+def _noisy_plane(rng, holes=None, sigma=0.01):
+    depth = (4.0 * (1 + rng.normal(0, sigma, (H, W)))).astype(np.float32)
+    if holes is not None:
+        depth[holes] = np.nan
+    return depth
+
+
+def _frame(depth, t_s, still):
+    return DepthFrame(t_s=t_s, depth_m=depth, intrinsics=INTR, still=still)
+
+
+def test_hovering_averages_over_frames_and_moving_is_exactly_the_single_frame_result():
+    rng = np.random.default_rng(3)
+    frames = [_noisy_plane(rng) for _ in range(5)]
+    hover, plain = Consensus(EnhancerConfig()), Consensus(EnhancerConfig())
+    for i, d in enumerate(frames):
+        out_h = hover.enhance(_frame(d, 1.0 + i / 30, still=True))
+        out_p = plain.enhance(_frame(d, 1.0 + i / 30, still=False))
+    err_h, err_p = np.abs(out_h.depth_m - 4.0).mean(), np.abs(out_p.depth_m - 4.0).mean()
+    assert err_h < 0.7 * err_p                    # 5 frames agreeing (within 5 %): the noise falls further
+    # the first moving frame carries nothing over from the hover
+    d = _noisy_plane(rng)
+    moved = hover.enhance(_frame(d, 1.2, still=False)).depth_m
+    fresh = Consensus(EnhancerConfig()).enhance(_frame(d, 1.2, still=False)).depth_m
+    assert np.array_equal(moved, fresh, equal_nan=True)
+
+
+def test_hover_off_ignores_still():
+    rng = np.random.default_rng(4)
+    a, b = Consensus(EnhancerConfig(hover=False)), Consensus(EnhancerConfig())
+    for i in range(3):
+        d = _noisy_plane(rng)
+        out_a = a.enhance(_frame(d, 1.0 + i / 30, still=True)).depth_m
+        out_b = b.enhance(_frame(d, 1.0 + i / 30, still=False)).depth_m
+        assert np.array_equal(out_a, out_b, equal_nan=True)
+
+
+def test_a_hole_bridged_from_earlier_frames_says_so_and_expires():
+    rng = np.random.default_rng(5)
+    holes = np.zeros((H, W), bool)
+    holes[:, 30:50] = True                        # 20 px wide: too wide for a spatial fill
+    e = Consensus(EnhancerConfig())               # temporal_frames 5
+    t = [1.0 + i / 30 for i in range(8)]
+    for i in range(4):                            # four agreeing frames
+        e.enhance(_frame(_noisy_plane(rng), t[i], still=True))
+    outs = [e.enhance(_frame(_noisy_plane(rng, holes), t[4 + k], still=True)) for k in range(3)]
+    for out in outs[:2]:
+        mid = out.depth_m[:, 38:42]
+        assert np.isfinite(mid).all() and np.abs(mid - 4.0).max() < 0.2    # bridged from the hover
+        assert (out.confidence[:, :20] == 1.0).all()
+    assert np.allclose(outs[1].confidence[:, 38:42], 0.9)      # temporal's: 2 agreeing frames behind it
+    assert np.isnan(outs[2].depth_m[:, 38:42]).all()    # stale for at most temporal_frames - 2 frames
+    plain = Consensus(EnhancerConfig()).enhance(_frame(_noisy_plane(rng, holes), t[7], still=False))
+    assert np.isnan(plain.depth_m[:, 38:42]).all()      # a single frame cannot know it

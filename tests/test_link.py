@@ -235,6 +235,59 @@ def test_attitude_history_interpolates_at_capture_time(peer):
         link.close()
 
 
+def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
+    link = open_link(peer)
+    stamps = []
+    link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
+    try:
+        heartbeat(peer, sysid=1)
+        link.wait_connected(2.0)
+        # asked for LOCAL_POSITION_NED at velocity_hz (after ATTITUDE and SYSTEM_TIME, one at a time)
+        for _ in range(3):
+            peer.pump(2.0, until=lambda: bool(peer.of("COMMAND_LONG")))
+            peer.send("command_ack", command=511, result=0)
+            peer.pump(0.3)
+        asked = {int(c.param1): c.param2 for c in peer.of("COMMAND_LONG")}
+        assert asked[32] == pytest.approx(1e6 / 10.0)
+        peer.send("attitude", time_boot_ms=1000, roll=0.0, pitch=0.0, yaw=0.0, rollspeed=0.03, pitchspeed=0.0,
+                  yawspeed=0.04)
+        peer.pump(0.05)
+        peer.send("attitude", time_boot_ms=1050, roll=0.0, pitch=0.0, yaw=0.0, rollspeed=0.0, pitchspeed=0.0,
+                  yawspeed=0.0)
+        deadline = time.monotonic() + 2
+        while len(stamps) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        t1, t2 = stamps
+        mid = link.attitude_at((t1 + t2) / 2)
+        assert mid.rate_rad_s == pytest.approx(0.05, abs=1e-6)   # the larger of the two around it
+        assert mid.speed_mps is None                              # no velocity heard: not known, never still
+        peer.send("local_position_ned", time_boot_ms=1040, x=1.0, y=2.0, z=-1.0, vx=0.3, vy=0.4, vz=0.0)
+        peer.send("local_position_ned", time_boot_ms=1045, x=1.0, y=2.0, z=-1.0, vx=float("nan"),
+                  vy=0.0, vz=0.0)    # an autopilot without an estimate: no sample
+        deadline = time.monotonic() + 2
+        while link.attitude_at(t2) is not None and link.attitude_at(t2).speed_mps is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert link.attitude_at(t2).speed_mps == pytest.approx(0.5, abs=1e-6)
+        assert link.attitude_at(t2).rate_rad_s == pytest.approx(0.0, abs=1e-9)
+        assert link.attitude_at(t2 + 0.1).speed_mps == pytest.approx(0.5, abs=1e-6)   # within 0.25 s
+    finally:
+        link.close()
+
+
+def test_velocity_is_not_asked_for_when_turned_off(peer):
+    link = open_link(peer, velocity_hz=0.0)
+    try:
+        heartbeat(peer, sysid=1)
+        link.wait_connected(2.0)
+        for _ in range(3):
+            peer.pump(1.2, until=lambda: bool(peer.of("COMMAND_LONG")))
+            peer.send("command_ack", command=511, result=0)
+        assert {int(c.param1) for c in peer.of("COMMAND_LONG")} == {30, 2}
+    finally:
+        link.close()
+
+
 def test_distance_sensor_callback_gives_range_samples(peer):
     link = open_link(peer)
     samples = []

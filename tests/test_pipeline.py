@@ -246,3 +246,42 @@ def test_fusion_ground_reject_false_keeps_the_ground_pixels():
         assert (kept <= masked).all()               # more obstacle pixels can only lower an element
         nearer += int((kept < masked).sum())
     assert nearer > 0
+
+
+class _Recorder:
+    """An enhancer that changes nothing and notes what the pipeline told it."""
+
+    name = "recorder"
+
+    def __init__(self):
+        self.still = []
+
+    def enhance(self, f):
+        self.still.append(f.still)
+        return f
+
+    def reset(self):
+        pass
+
+
+def test_the_enhancer_is_told_still_only_when_speed_and_rate_say_so():
+    from companion.frame import Attitude
+    from companion.pipeline import is_still
+    cfg = load_config(None, {"enhancer.name": "none", "rangefinder.source": "none"})
+    e = cfg.enhancer
+    assert e.still_speed_mps == 0.2 and e.still_rate_dps == 3.0
+    hover = Attitude(1.0, 0.0, 0.0, 0.0, rate_rad_s=0.01, speed_mps=0.05)
+    assert is_still(hover, e)
+    assert not is_still(None, e)                                          # no attitude: unknown
+    assert not is_still(replace(hover, speed_mps=None), e)                # no velocity heard: unknown
+    assert not is_still(replace(hover, rate_rad_s=None), e)
+    assert not is_still(replace(hover, speed_mps=0.25), e)                # drifting
+    assert not is_still(replace(hover, rate_rad_s=np.radians(4.0)), e)    # yawing
+    assert not is_still(hover, replace(e, hover=False))
+    rec = _Recorder()
+    core = Pipeline(cfg, enhancer=rec)
+    r1 = core.on_frame(frame(10.0, 1), hover, None, now_s=10.005)
+    r2 = core.on_frame(frame(10.1, 2), replace(hover, speed_mps=1.0), None, now_s=10.105)
+    r3 = core.on_frame(frame(10.2, 3), None, None, now_s=10.205)
+    assert rec.still == [True, False, False]
+    assert (r1.still, r2.still, r3.still) == (True, False, False)

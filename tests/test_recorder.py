@@ -52,7 +52,7 @@ def test_run_folder_round_trip(tmp_path):
             rec.tap(direction, pkt, T_WALL + 0.01 * k)
         for i, d in enumerate(depths):
             frame = DepthFrame(0.1 * i, d, INTR, seq=i, source="test", left_grey=grey if i == 0 else None)
-            att = Attitude(0.1 * i, 0.01 * i, -0.02, 0.5)
+            att = Attitude(0.1 * i, 0.01 * i, -0.02, 0.5, rate_rad_s=0.01, speed_mps=None if i % 2 else 0.1)
             rng_sample = RangeSample(0.1 * i - 0.01, 150 + i, 5, 4000)
             rec.input_frame(frame, att, rng_sample, now_s=0.1 * i + 0.02, autopilot="ardupilot")
             rec.input_range(rng_sample, now_s=0.1 * i + 0.021, time_boot_ms=100 * i + 1)
@@ -89,7 +89,8 @@ def test_run_folder_round_trip(tmp_path):
     frames = [r for r in pipe if r["k"] == "frame"]
     assert [r["n"] for r in frames] == list(range(6)) and all(r["stored"] for r in frames)
     assert frames[3]["attitude"] == {"t_s": 0.30000000000000004, "roll_rad": 0.03, "pitch_rad": -0.02,
-                                     "yaw_rad": 0.5}
+                                     "yaw_rad": 0.5, "rate_rad_s": 0.01, "speed_mps": None}
+    assert frames[2]["attitude"]["speed_mps"] == 0.1       # what decides enhancer.hover, for replay
     assert frames[2]["range"]["range_cm"] == 152 and frames[2]["autopilot"] == "ardupilot"
     outs = [r for r in pipe if r["k"] == "out"]
     assert outs[0]["fields"]["distances"] == [65535] * 72

@@ -15,7 +15,8 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
                   both images (so left/right correspondence is kept), then SGBM again.
 - ``consensus``   each measurement averaged with the neighbours within 10 % of it (outliers left as
                   measured), and a hole filled only where its 5x5 neighbourhood is measured and flat
-                  and no depth edge is near, with the nearest value there.
+                  and no depth edge is near, with the nearest value there; while the vehicle is
+                  known still, ``temporal`` first.
 """
 
 from __future__ import annotations
@@ -282,6 +283,9 @@ class Consensus:
        more than ``edge_spread`` and ``edge_spread_px``), where the low-light matcher's gross
        errors sit: foreground fattened over the background, a repeated pattern matched at the
        wrong period.
+    0. Only while the vehicle is known still (``frame.still``, set by the pipeline from its
+       speed and body rate; ``enhancer.hover``): ``temporal`` first, over the last
+       ``temporal_frames`` frames. Moving or unknown, it is reset and skipped.
     Parameters were chosen on the training scenes (docs/models.md).
     """
 
@@ -302,9 +306,10 @@ class Consensus:
         self.edge_spread_px = edge_spread_px
         self._one: np.ndarray | None = None
         self._offsets: tuple[int, np.ndarray] | None = None      # (padded width, flat offsets)
+        self._temporal = Temporal(self.cfg)                       # the hover stage (enhancer.hover)
 
     def reset(self) -> None:
-        pass
+        self._temporal.reset()
 
     def _ones(self, shape) -> np.ndarray:
         if self._one is None or self._one.shape != shape:
@@ -342,6 +347,22 @@ class Consensus:
         return mean, cnt > 0
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
+        bridged = None
+        if frame.still and self.cfg.hover:
+            # Hovering: average over frames first (``temporal``). Its bridged holes enter as
+            # measurements, and keep their own (lower) confidence in the output.
+            raw = frame.depth_m
+            frame = self._temporal.enhance(frame)
+            bridged = np.isnan(raw) & np.isfinite(frame.depth_m)
+            t_conf = frame.confidence
+        else:
+            self._temporal.reset()    # moving or unknown: nothing carried over from a hover
+        out = self._spatial(frame)
+        if bridged is not None and bridged.any():
+            out.confidence[bridged] = np.minimum(out.confidence[bridged], t_conf[bridged])
+        return out
+
+    def _spatial(self, frame: DepthFrame) -> DepthFrame:
         d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
         shape = d.shape
         # cv2 masks (0/255) and masked copies throughout: numpy's masked assignment branches per
