@@ -235,6 +235,14 @@ def test_attitude_history_interpolates_at_capture_time(peer):
         link.close()
 
 
+def ack_interval_requests(peer, n):
+    """Accept the link's SET_MESSAGE_INTERVAL requests n times (it sends one at a time)."""
+    for _ in range(n):
+        peer.pump(1.5, until=lambda: bool(peer.of("COMMAND_LONG")))
+        peer.send("command_ack", command=511, result=0)
+        peer.pump(0.3)
+
+
 def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
     link = open_link(peer)
     stamps = []
@@ -243,10 +251,7 @@ def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         # asked for LOCAL_POSITION_NED at velocity_hz (after ATTITUDE and SYSTEM_TIME, one at a time)
-        for _ in range(3):
-            peer.pump(2.0, until=lambda: bool(peer.of("COMMAND_LONG")))
-            peer.send("command_ack", command=511, result=0)
-            peer.pump(0.3)
+        ack_interval_requests(peer, 3)
         asked = {int(c.param1): c.param2 for c in peer.of("COMMAND_LONG")}
         assert asked[32] == pytest.approx(1e6 / 10.0)
         peer.send("attitude", time_boot_ms=1000, roll=0.0, pitch=0.0, yaw=0.0, rollspeed=0.03, pitchspeed=0.0,
@@ -280,9 +285,7 @@ def test_velocity_is_not_asked_for_when_turned_off(peer):
     try:
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
-        for _ in range(3):
-            peer.pump(1.2, until=lambda: bool(peer.of("COMMAND_LONG")))
-            peer.send("command_ack", command=511, result=0)
+        ack_interval_requests(peer, 3)
         assert {int(c.param1) for c in peer.of("COMMAND_LONG")} == {30, 2}
     finally:
         link.close()
