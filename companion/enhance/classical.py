@@ -30,6 +30,10 @@ from companion.errors import ConfigError
 from companion.frame import DepthFrame
 
 
+_TINY = float(np.finfo(np.float32).smallest_subnormal)   # cv2.inRange(d, _TINY, _FLT_MAX): finite and > 0
+_FLT_MAX = float(np.finfo(np.float32).max)
+
+
 def finite_mask(depth_m: np.ndarray) -> np.ndarray:
     """True where the depth is a real measurement (finite and > 0)."""
     return np.isfinite(depth_m) & (depth_m > 0)
@@ -178,36 +182,73 @@ class Temporal:
         self.reset()
 
     def reset(self) -> None:
-        self._q: np.ndarray | None = None      # running inverse depth, NaN = none
-        self._n: np.ndarray | None = None      # agreeing frames behind it (float, decays in holes)
+        self._q: np.ndarray | None = None      # running inverse depth (meaningful where _n > 0)
+        self._n: np.ndarray | None = None      # agreeing frames behind it (uint8, decays in holes)
         self._last_t: float | None = None
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
-        d = frame.depth_m
+        depth, conf, _measured = self.step(frame)
+        return frame.with_depth(depth, conf)
+
+    def _tables(self, n_max: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per count of agreeing frames k (0..255): a hole's confidence, and 255 where it is kept."""
+        key = (n_max, self.cfg.confidence_min)
+        if getattr(self, "_lut_key", None) != key:
+            k = np.arange(256, dtype=np.float32)
+            conf = np.clip(np.where(k >= 1, k / np.float32(n_max) + 0.5 * (k >= 2), 0.0).astype(np.float32), 0, 1)
+            keep = (k >= 1) & ~(conf < self.cfg.confidence_min)
+            self._luts, self._lut_key = (conf, np.where(keep, 255, 0).astype(np.uint8)), key
+        return self._luts
+
+    def step(self, frame: DepthFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One frame: (depth, confidence, measured: uint8 255 where the input measured). The depth
+        is what ``finish`` would return (confidence below ``confidence_min`` NaN, +-inf passed)."""
+        d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)
         if (self._q is not None and self._q.shape != d.shape) or (
                 self._last_t is not None and not (0.0 <= frame.t_s - self._last_t <= self.max_gap_s)):
             self.reset()
         self._last_t = frame.t_s
-        n_max = float(self.cfg.temporal_frames)
-        m = finite_mask(d)
-        q = np.where(m, 1.0 / np.where(m, d, 1.0), np.nan).astype(np.float32)
+        n_max = int(self.cfg.temporal_frames)
+        # Only the measured pixels (2-9 % at 3 lux) change their estimate; the rest only age, so
+        # the update is sparse and the rest a few whole-image cv2 passes.
+        mu8 = cv2.inRange(d, _TINY, _FLT_MAX)                  # 255 = measured (finite, > 0)
+        idx = np.flatnonzero(mu8)
+        q_i = np.float32(1.0) / d.reshape(-1)[idx]
         if self._q is None:
-            self._q, self._n = q.copy(), m.astype(np.float32)
-            return finish(frame, d.astype(np.float32), m.astype(np.float32), self.cfg)
-        qs, ns = self._q, self._n
-        with np.errstate(invalid="ignore"):
-            agree = m & (np.abs(q - qs) <= self.rel * qs)
-        new = m & ~agree
-        ns_a = np.minimum(ns + 1.0, n_max)
-        qs = np.where(agree, qs + (q - qs) / np.maximum(ns_a, 1.0), qs)
-        qs = np.where(new, q, qs)
-        ns = np.where(agree, ns_a, np.where(new, 1.0, np.maximum(ns - 1.0, 0.0)))
-        qs = np.where(ns > 0, qs, np.nan).astype(np.float32)
-        self._q, self._n = qs, ns.astype(np.float32)
-        conf = np.where(m, 1.0, np.where(ns >= 1.0, ns / n_max + 0.5 * (ns >= 2), 0.0)).astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth = (1.0 / qs).astype(np.float32)
-        return finish(frame, depth, conf, self.cfg)
+            self._q = np.full(d.shape, np.nan, np.float32)
+            self._n = np.zeros(d.shape, np.uint8)             # agreeing frames behind the estimate
+            self._q.reshape(-1)[idx] = q_i
+            self._n.reshape(-1)[idx] = 1
+            depth = np.full(d.shape, np.nan, np.float32)
+            cv2.copyTo(d, mu8, depth)
+        else:
+            qs, ns = self._q.reshape(-1), self._n.reshape(-1)
+            qs_i, ns_i = qs[idx], ns[idx]
+            with np.errstate(invalid="ignore"):
+                agree = (ns_i > 0) & (np.abs(q_i - qs_i) <= np.float32(self.rel) * qs_i)
+            ns_a = np.minimum(ns_i.astype(np.float32) + 1.0, np.float32(n_max))
+            cv2.subtract(self._n, 1, dst=self._n)               # every pixel ages (saturating at 0) ...
+            qs[idx] = np.where(agree, qs_i + (q_i - qs_i) / np.maximum(ns_a, np.float32(1.0)), q_i)
+            ns[idx] = np.where(agree, ns_a, 1.0).astype(np.uint8)   # ... a measured one is renewed
+            with np.errstate(divide="ignore", invalid="ignore"):
+                depth = np.float32(1.0) / self._q
+        # confidence: 1 measured; a hole with k agreeing frames behind it k / N + 0.5 (k >= 2), else
+        # nothing (so a hole is bridged from three agreeing frames on, for at most N - 2 frames). Per k
+        # from a table: the threshold is then applied exactly as ``finish`` applies it.
+        conf_lut, valid_lut = self._tables(n_max)
+        conf = cv2.LUT(self._n, conf_lut)
+        valid = cv2.LUT(self._n, valid_lut)
+        conf.reshape(-1)[idx] = 1.0
+        valid.reshape(-1)[idx] = 255
+        cv2.bitwise_and(valid, cv2.inRange(depth, _TINY, _FLT_MAX), dst=valid)
+        out = np.full(d.shape, np.nan, np.float32)
+        cv2.copyTo(depth, valid, out)
+        conf_out = np.zeros(d.shape, np.float32)
+        cv2.copyTo(conf, valid, conf_out)
+        inf = cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ)   # too close / too far pass through
+        cv2.copyTo(d, inf, out)
+        cv2.copyTo(np.ones_like(conf_out), inf, conf_out)
+        return out, conf_out, mu8
 
 
 class Photometric:
@@ -351,15 +392,14 @@ class Consensus:
         if frame.still and self.cfg.hover:
             # Hovering: average over frames first (``temporal``). Its bridged holes enter as
             # measurements, and keep their own (lower) confidence in the output.
-            raw = frame.depth_m
-            frame = self._temporal.enhance(frame)
-            bridged = np.isnan(raw) & np.isfinite(frame.depth_m)
-            t_conf = frame.confidence
+            depth, t_conf, measured = self._temporal.step(frame)
+            bridged = cv2.bitwise_and(cv2.inRange(depth, _TINY, _FLT_MAX), cv2.bitwise_not(measured))
+            frame = frame.with_depth(depth, t_conf)
         else:
             self._temporal.reset()    # moving or unknown: nothing carried over from a hover
         out = self._spatial(frame)
-        if bridged is not None and bridged.any():
-            out.confidence[bridged] = np.minimum(out.confidence[bridged], t_conf[bridged])
+        if bridged is not None:
+            cv2.copyTo(cv2.min(out.confidence, t_conf), bridged, out.confidence)
         return out
 
     def _spatial(self, frame: DepthFrame) -> DepthFrame:
