@@ -193,6 +193,8 @@ def recorded_config(info: dict, run_dir: Path) -> Config:
         enh = dict(enh)
         # Recorded before the sector guard existed: its messages were the enhancer's own sectors.
         enh.setdefault("guard", False)
+        # ... or before the hover stage: its frames never averaged over time (nor carried the speed).
+        enh.setdefault("hover", False)
         resolved = (info.get("model") or {}).get("resolved")
         if enh.get("name", "default") == "default" and isinstance(resolved, str) and resolved:
             # 'default' ran as whatever the manifest named then (none until 2026-12-17, consensus

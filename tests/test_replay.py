@@ -253,6 +253,27 @@ def test_a_companion_sitl_run_replays_identically(tmp_path):
     assert len(result.outputs["DISTANCE_SENSOR"]) > 20
 
 
+def test_a_hovering_sitl_run_averages_over_frames_and_replays_identically(tmp_path):
+    """Hovering before the screen (the fake's LOCAL_POSITION_NED says 0 m/s): consensus's hover stage runs,
+    and the recorded attitudes (with speed and body rate) make replay decide it the same way."""
+    import subprocess
+    import sys
+    runs, out = tmp_path / "runs", tmp_path / "summary.json"
+    subprocess.run([sys.executable, "-m", "companion", "sitl", "--duration", "4", "--world", "screen", "--quiet",
+                    "--enhancer", "consensus", "--json", str(out), "--set", f'log.dir="{runs}"'],
+                   check=True, timeout=180, capture_output=True)
+    summary = json.loads(out.read_text())["companion"]
+    assert summary["frames"] >= 8 and summary["frames_still"] >= summary["frames"] - 3   # once the velocity is heard
+    (run,) = runs.iterdir()
+    pipe = [json.loads(line) for line in (run / "pipeline.jsonl").read_text().splitlines()]
+    speeds = [r["attitude"]["speed_mps"] for r in pipe if r.get("k") == "frame" and r.get("attitude")]
+    assert speeds and max(s for s in speeds if s is not None) < 0.01
+    result = replay_run(run)
+    _against, reports = check(result, set(), {})
+    assert result.frames_replayed == summary["frames"]
+    assert all(r.ok for r in reports), [(r.kind, r.missing, r.extra, r.differences[:3]) for r in reports]
+
+
 def test_a_run_recorded_before_the_sector_guard_replays_without_it(tmp_path):
     """Runs recorded before enhancer.guard existed sent the enhancer's own sectors; replayed, they get the
     same (guard off), while a run that recorded the key keeps what it recorded."""
@@ -262,6 +283,9 @@ def test_a_run_recorded_before_the_sector_guard_replays_without_it(tmp_path):
     new = {"config": {"enhancer": {"name": "ours", "guard": True}}}
     assert recorded_config(new, tmp_path).enhancer.guard is True
     assert recorded_config({"config": {}}, tmp_path).enhancer.guard is True    # no enhancer section: defaults
+    assert recorded_config(old, tmp_path).enhancer.hover is False               # nor before the hover stage
+    assert recorded_config({"config": {"enhancer": {"name": "consensus", "guard": True, "hover": True}}},
+                           tmp_path).enhancer.hover is True
 
 
 def test_a_run_with_the_default_enhancer_replays_the_one_it_ran():
