@@ -14,10 +14,12 @@ from tests.conftest import SHARED_DATA
 
 H, W = 60, 80
 INTR = Intrinsics(100.0, 100.0, W / 2 - 0.5, H / 2 - 0.5, W, H, 0.12)
+# Disparity 24 px at 5 m: 1.5 px is 6 %, so the relative tolerance (10 %) decides.
+INTR_NEAR = Intrinsics(1000.0, 1000.0, W / 2 - 0.5, H / 2 - 0.5, W, H, 0.12)
 
 
-def run(depth, **cfg) -> DepthFrame:
-    frame = DepthFrame(t_s=0.0, depth_m=depth.astype(np.float32), intrinsics=INTR)
+def run(depth, intr=INTR, **cfg) -> DepthFrame:
+    frame = DepthFrame(t_s=0.0, depth_m=depth.astype(np.float32), intrinsics=intr)
     return Consensus(dataclasses.replace(EnhancerConfig(), **cfg)).enhance(frame)
 
 
@@ -51,7 +53,7 @@ def test_the_mean_leaves_out_values_beyond_rel_of_the_pixel_itself():
     depth[:, 40:] = 4.0                          # 25 % nearer in inverse depth: never averaged in
     depth[10, 10] = 5.2                          # within 10 % of its neighbours: pulled to their mean
     depth[30, 36] = 5.2                          # the same, 4 px from the 4 m surface
-    out = run(depth)
+    out = run(depth, INTR_NEAR)
     assert np.allclose(out.depth_m[:, 41:], 4.0, rtol=1e-6)
     assert np.allclose(out.depth_m[:, 20:28], 5.0, rtol=1e-6)   # beyond 7 px of both
     # every measurement of its 15x15 px agrees: the mean of all 225
@@ -73,8 +75,28 @@ def test_a_thin_pole_before_a_wall_keeps_its_measured_depth():
 def test_a_measurement_that_disagrees_is_left_exactly_as_measured():
     depth = np.full((H, W), 3.0, np.float32)
     depth[30, 40] = 3.9                          # 23 % off in inverse depth: not part of the consensus
-    out = run(depth)
+    out = run(depth, INTR_NEAR)
     assert out.depth_m[30, 40] == np.float32(3.9)
+
+
+def test_at_range_the_smoothing_tolerance_is_the_matchers_disparity_noise():
+    """fx * baseline = 12 px m: 10 m is 1.2 px of disparity, 12 m 1.0 px. They agree within 1.5 px, so
+    they average; a hole (disparity 0, also within 1.5 px of 1.2) never counts, or the mean would drift
+    toward infinity."""
+    rng = np.random.default_rng(2)
+    depth = np.where(rng.random((H, W)) < 0.5, 10.0, 12.0).astype(np.float32)   # 18 % apart, within 0.2 px
+    depth[:, 60:] = 4.0                           # an edge: the pixels within 7 px of it take the per-neighbour mean
+    holes = rng.random((H, W)) < 0.5
+    depth[holes] = np.nan
+    out = run(depth)
+    for cols in (slice(10, 45), slice(53, 60)):   # far from the edge (box mean), beside it (per neighbour)
+        inner = out.depth_m[10:50, cols][~holes[10:50, cols]]
+        assert (inner > 10.05).all() and (inner < 11.95).all()   # every one averaged across the 18 %
+        assert abs(float(np.median(inner)) - 1 / ((1 / 10 + 1 / 12) / 2)) < 0.3   # the mean, not pulled far
+    near = np.full((H, W), 10.0, np.float32)
+    near[:, 40:] = 4.0                            # 3.0 vs 1.2 px: beyond 1.5 px of each other
+    out = run(near)
+    assert np.allclose(out.depth_m[:, 41:], 4.0, rtol=1e-6) and np.allclose(out.depth_m[:, :39], 10.0, rtol=1e-6)
 
 
 def test_a_small_hole_in_a_flat_surface_takes_the_nearest_neighbour():

@@ -13,7 +13,7 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
                   reset on a size change, a time jump or ``reset()``.
 - ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
                   both images (so left/right correspondence is kept), then SGBM again.
-- ``consensus``   each measurement averaged with the neighbours within 10 % of it (outliers left as
+- ``consensus``   each measurement averaged with the neighbours within 10 % or 1.5 px of disparity of it (outliers left as
                   measured), and a hole filled only where its 5x5 neighbourhood is measured and flat
                   and no depth edge is near, with the nearest value there; while the vehicle is
                   known still, ``temporal`` first.
@@ -308,7 +308,8 @@ class Consensus:
     """``consensus``: smooth what agrees, fill only what is surrounded and away from depth edges.
 
     1. Each measurement takes the mean, in inverse depth, of the measurements of its 15x15 px that
-       lie within ``rel`` of its own value: all of them where the whole window agrees (a box filter),
+       lie within ``rel`` of its own value or ``smooth_px`` of disparity (at range the matcher's
+       noise is a fraction of a pixel, far more than ``rel``): all of them where the whole window agrees (a box filter),
        else itself and those among 32 sampled neighbours (the odd offsets in a checkerboard). Noise
        on a surface averages out, and a value on the other side of an edge (a thin pole before a
        wall, a mismatch) never enters the mean, so a measurement without agreeing neighbours is left
@@ -337,9 +338,10 @@ class Consensus:
 
     def __init__(self, cfg: EnhancerConfig | None = None, rel: float = 0.10, fill_min: int = 12,
                  fill_spread: float = 0.03, fill_spread_px: float = 0.5, edge_spread: float = 0.15,
-                 edge_spread_px: float = 2.0) -> None:
+                 edge_spread_px: float = 2.0, smooth_px: float = 1.5) -> None:
         self.cfg = cfg or EnhancerConfig()
         self.rel = rel
+        self.smooth_px = smooth_px
         self.fill_min = fill_min
         self.fill_spread = fill_spread
         self.edge_spread = edge_spread
@@ -378,7 +380,12 @@ class Consensus:
         qn = flat[base[:, None] + self._flat_offsets(wp)[None, :]]          # (N, 32)
         diff = qn - qc[:, None]
         np.abs(diff, out=diff)
-        ok = diff <= (qc * np.float32(self.rel))[:, None]
+        tol = qc * np.float32(self.rel)
+        if self._q_px > 0:
+            np.maximum(tol, np.float32(self._q_px), out=tol)
+        ok = diff <= tol[:, None]
+        if self._q_px > 0:
+            ok &= qn > 0      # a hole (0) is within px of a value at range: it must never count
         qn *= ok
         num = qn.sum(axis=1) + qc
         cnt = np.count_nonzero(ok, axis=1)
@@ -422,8 +429,15 @@ class Consensus:
         k = (2 * self.SMOOTH_HALF_PX + 1,) * 2
         win = np.ones(k, np.uint8)
         q_hi, q_lo = cv2.dilate(q, win), cv2.erode(q_meas, win)   # nearest and farthest measured around
-        uniform = cv2.compare(q_hi, q * np.float32(1.0 + self.rel), cv2.CMP_LE)
-        cv2.bitwise_and(uniform, cv2.compare(q_lo, q * np.float32(1.0 - self.rel), cv2.CMP_GE), dst=uniform)
+        fb = frame.intrinsics.fx * frame.intrinsics.baseline_m       # disparity px = fb * q
+        self._q_px = self.smooth_px / fb if self.smooth_px > 0 and fb > 0 else 0.0
+        if self._q_px > 0:
+            tol = cv2.max(q * np.float32(self.rel), self._q_px)
+            uniform = cv2.compare(q_hi, q + tol, cv2.CMP_LE)
+            cv2.bitwise_and(uniform, cv2.compare(q_lo, q - tol, cv2.CMP_GE), dst=uniform)
+        else:
+            uniform = cv2.compare(q_hi, q * np.float32(1.0 + self.rel), cv2.CMP_LE)
+            cv2.bitwise_and(uniform, cv2.compare(q_lo, q * np.float32(1.0 - self.rel), cv2.CMP_GE), dst=uniform)
         cv2.bitwise_and(uniform, mu8, dst=uniform)
         n_meas = cv2.boxFilter(mu8, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)   # 255 each
         cv2.bitwise_and(uniform, cv2.compare(n_meas, 255.0 * 1.5, cv2.CMP_GE), dst=uniform)   # not alone
