@@ -213,8 +213,10 @@ class _GapMeter:
 
 
 def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enhancer: str,
-               weights_dir: str, fps: float = 100.0, progress=None) -> dict:
-    """Run the real daemon for ``warmup_s + duration_s`` and measure the last ``duration_s``."""
+               weights_dir: str, fps: float = 100.0, progress=None, hover: bool = False) -> dict:
+    """Run the real daemon for ``warmup_s + duration_s`` and measure the last ``duration_s``. With
+    ``hover`` the fake reports a position at 0 m/s (LOCAL_POSITION_NED), so the vehicle is known still
+    and ``consensus`` runs its hover stage on every frame."""
     from sitl.fake_autopilot import FakeAutopilot, sine_pitch
     from .config import load_config
     from . import geometry
@@ -288,8 +290,10 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     # A hovering vehicle's attitude is never still: the fake reports a +-0.5 degree pitch wobble, so the
     # attitude at each capture (interpolated) is new every frame and the geometry rebuilds its per-pixel
     # tables every frame, as in flight. (Level and constant, they were built once.)
+    # The wobble's body rate peaks at 0.8 deg/s, under enhancer.still_rate_dps: with --hover it is still.
+    position = (lambda _t: (0.0, 0.0, -1.5, 0.0, 0.0, 0.0)) if hover else None
     with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", record_max=500,
-                       attitude=sine_pitch(math.radians(0.5), 4.0)) as fake:
+                       attitude=sine_pitch(math.radians(0.5), 4.0), position=position) as fake:
         runner = threading.Thread(target=daemon.run, args=(total_s,), name="bench-daemon", daemon=True)
         t0 = clock()
         runner.start()
@@ -340,6 +344,7 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     stages["frame_to_message"] = stats_ms(lat)
     return {
         "enhancer": enhancer, "backend": backend, "pipeline_build_s": build_s, "target_fps": fps,
+        "hover": hover, "frames_still": summary["frames_still"], "frames": summary["frames"],
         "measured_s": window_s, "warmup_s": warmup_s,
         "fps": frames / window_s,
         "obstacle_distance_hz": meters["OBSTACLE_DISTANCE"].result()["rate_hz"],
@@ -784,7 +789,8 @@ def table(res: dict) -> str:
     full = res.get("full")
     if full:
         lines += [f"full path (real daemon, UDP to fake autopilot, enhancer '{full['enhancer']}'"
-                  f"{', backend ' + full['backend']['chosen'] if full.get('backend') else ''}), "
+                  f"{', backend ' + full['backend']['chosen'] if full.get('backend') else ''}"
+                  f"{', hovering: ' + str(full['frames_still']) + ' of ' + str(full['frames']) + ' frames still' if full.get('hover') else ''}), "
                   f"{full['measured_s']:.1f} s after {full['warmup_s']:.0f} s warm-up:",
                   f"  frames/s {_f(full['fps'], '{:.1f}')} (source {full['target_fps']:.0f}), OBSTACLE_DISTANCE "
                   f"{_f(full['obstacle_distance_hz'], '{:.1f}')} Hz, dropped {full['frames_dropped']}",
@@ -869,7 +875,7 @@ def table(res: dict) -> str:
 
 def run_bench(resolution: str = "640x360", duration_s: float = 20.0, warmup_s: float = 3.0,
               parts=PARTS, enhancer: str = "default", weights_dir: str = "", fps: float = 100.0,
-              repeats: int = 30, middlebury: Path = DEFAULT_MIDDLEBURY, progress=None) -> dict:
+              repeats: int = 30, middlebury: Path = DEFAULT_MIDDLEBURY, progress=None, hover: bool = False) -> dict:
     if resolution not in RESOLUTIONS:
         raise ConfigError(f"--resolution {resolution!r}: one of {', '.join(RESOLUTIONS)}")
     bad = [p for p in parts if p not in PARTS]
@@ -881,7 +887,8 @@ def run_bench(resolution: str = "640x360", duration_s: float = 20.0, warmup_s: f
     res["env"]["host_speed_start"] = host_speed()
     if "full" in parts:
         name, note = resolve_enhancer(enhancer, weights_dir)
-        res["full"] = bench_full(width, height, duration_s, warmup_s, name, weights_dir, fps, progress)
+        res["full"] = bench_full(width, height, duration_s, warmup_s, name, weights_dir, fps, progress,
+                                 hover=hover)
         if note:
             res["full"]["note"] = note
     if "model" in parts:
@@ -911,6 +918,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=float, default=3.0, metavar="S", help="unmeasured seconds first (default 3)")
     p.add_argument("--fps", type=float, default=100.0, help="frames/s the simulated camera delivers (default 100)")
     p.add_argument("--enhancer", default="default", help="enhancer for the full path (default: the shipped default)")
+    p.add_argument("--hover", action="store_true",
+                   help="full path with the vehicle hovering: the fake sends LOCAL_POSITION_NED at 0 m/s, so "
+                        "consensus runs its hover stage (enhancer.hover)")
     p.add_argument("--weights-dir", default="", metavar="DIR", help="model weights folder (default: models/)")
     p.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated subset of {','.join(PARTS)}")
     p.add_argument("--repeats", type=int, default=30, help="timed repeats for model/geometry/uvc (default 30)")
@@ -933,7 +943,8 @@ def run(args) -> int:
     def progress(text):
         print(f"\r{text}   ", end="", file=sys.stderr, flush=True)
     res = run_bench(args.resolution, args.duration, args.warmup, parts, args.enhancer, args.weights_dir,
-                    args.fps, args.repeats, Path(args.middlebury), None if args.quiet else progress)
+                    args.fps, args.repeats, Path(args.middlebury), None if args.quiet else progress,
+                    hover=args.hover)
     if not args.quiet:
         print(file=sys.stderr)
     print(table(res))

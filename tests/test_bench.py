@@ -86,6 +86,17 @@ def test_full_path_run_with_the_real_daemon(tmp_path):
     assert full["tables_ahead"]["where"] in ("process", "thread", "none")   # says where the tables were built
 
 
+def test_full_path_hovering_runs_the_hover_stage():
+    """--hover: the fake sends LOCAL_POSITION_NED at 0 m/s, so consensus is told the vehicle is still."""
+    res = bench.run_bench(duration_s=1.5, warmup_s=0.5, parts=("full",), enhancer="consensus", fps=30, hover=True)
+    full = res["full"]
+    assert full["hover"] and full["frames"] > 10 and not full["errors"]
+    # the link asks for its streams one at a time: LOCAL_POSITION_NED comes third, within about a second
+    assert full["frames_still"] >= 10
+    plain = bench.run_bench(duration_s=1.0, warmup_s=0.3, parts=("full",), enhancer="consensus", fps=30)["full"]
+    assert plain["frames_still"] == 0                      # no position from the fake: never taken for still
+
+
 def test_model_part_compares_against_eager_fp32():
     m = bench.bench_model(160, 90, "", repeats=3)
     assert m["max_error_cm"] <= 1.0                      # the backend chosen is accurate, whatever its speed
