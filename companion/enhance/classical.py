@@ -200,6 +200,32 @@ class Temporal:
             self._luts, self._lut_key = (conf, np.where(keep, 255, 0).astype(np.uint8)), key
         return self._luts
 
+    def _dense_update(self, d: np.ndarray, mu8: np.ndarray, n_max: int) -> np.ndarray:
+        """The same update as the sparse one, in whole-image passes: faster once more than 1/8 of the
+        pixels are measured (a lit frame). Every float step is the same float32 operation, so the two
+        agree to the bit. Returns 1 / the new estimate."""
+        qs, ns = self._q, self._n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.float32(1.0) / d
+            diff = cv2.absdiff(q, qs)
+        tol = qs * np.float32(self.rel)
+        agree = cv2.compare(diff, tol, cv2.CMP_LE)               # NaN never compares: no estimate, no agree
+        cv2.bitwise_and(agree, mu8, dst=agree)
+        cv2.bitwise_and(agree, cv2.compare(ns, 0, cv2.CMP_GT), dst=agree)
+        new = cv2.bitwise_and(mu8, cv2.bitwise_not(agree))
+        ns_a = cv2.min(cv2.add(ns, 1), n_max)                    # >= 1: the old max(., 1) changes nothing
+        with np.errstate(invalid="ignore", over="ignore"):
+            upd = q - qs
+            upd /= ns_a.astype(np.float32)
+            upd += qs
+        cv2.subtract(ns, 1, dst=ns)                               # every pixel ages ...
+        cv2.copyTo(ns_a, agree, ns)                               # ... an agreeing one counts up,
+        cv2.copyTo(self._ones(ns.shape, np.uint8), new, ns)       # a new one starts again
+        cv2.copyTo(upd, agree, qs)
+        cv2.copyTo(q, new, qs)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.float32(1.0) / qs
+
     def step(self, frame: DepthFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One frame: (depth, confidence, measured: uint8 255 where the input measured). The depth
         is what ``finish`` would return (confidence below ``confidence_min`` NaN, +-inf passed)."""
@@ -209,19 +235,20 @@ class Temporal:
             self.reset()
         self._last_t = frame.t_s
         n_max = int(self.cfg.temporal_frames)
-        # Only the measured pixels (2-9 % at 3 lux) change their estimate; the rest only age, so
-        # the update is sparse and the rest a few whole-image cv2 passes.
+        # Only the measured pixels (2-9 % at 3 lux) change their estimate; the rest only age, so at
+        # low light the update is sparse; on a lit frame whole-image passes are faster.
         mu8 = cv2.inRange(d, _TINY, _FLT_MAX)                  # 255 = measured (finite, > 0)
-        idx = np.flatnonzero(mu8)
-        q_i = np.float32(1.0) / d.reshape(-1)[idx]
         if self._q is None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                q = np.float32(1.0) / d
             self._q = np.full(d.shape, np.nan, np.float32)
-            self._n = np.zeros(d.shape, np.uint8)             # agreeing frames behind the estimate
-            self._q.reshape(-1)[idx] = q_i
-            self._n.reshape(-1)[idx] = 1
+            cv2.copyTo(q, mu8, self._q)
+            self._n = cv2.min(mu8, 1)                           # agreeing frames behind the estimate
             depth = np.full(d.shape, np.nan, np.float32)
             cv2.copyTo(d, mu8, depth)
-        else:
+        elif cv2.countNonZero(mu8) * 8 < d.size:
+            idx = np.flatnonzero(mu8)
+            q_i = np.float32(1.0) / d.reshape(-1)[idx]
             qs, ns = self._q.reshape(-1), self._n.reshape(-1)
             qs_i, ns_i = qs[idx], ns[idx]
             with np.errstate(invalid="ignore"):
@@ -232,14 +259,16 @@ class Temporal:
             ns[idx] = np.where(agree, ns_a, 1.0).astype(np.uint8)   # ... a measured one is renewed
             with np.errstate(divide="ignore", invalid="ignore"):
                 depth = np.float32(1.0) / self._q
+        else:
+            depth = self._dense_update(d, mu8, n_max)
         # confidence: 1 measured; a hole with k agreeing frames behind it k / N + 0.5 (k >= 2), else
         # nothing (so a hole is bridged from three agreeing frames on, for at most N - 2 frames). Per k
         # from a table: the threshold is then applied exactly as ``finish`` applies it.
         conf_lut, valid_lut = self._tables(n_max)
         conf = cv2.LUT(self._n, conf_lut)
         valid = cv2.LUT(self._n, valid_lut)
-        conf.reshape(-1)[idx] = 1.0
-        valid.reshape(-1)[idx] = 255
+        cv2.copyTo(self._ones(d.shape, np.float32), mu8, conf)
+        cv2.bitwise_or(valid, mu8, dst=valid)
         cv2.bitwise_and(valid, cv2.inRange(depth, _TINY, _FLT_MAX), dst=valid)
         out = np.full(d.shape, np.nan, np.float32)
         cv2.copyTo(depth, valid, out)
@@ -247,8 +276,14 @@ class Temporal:
         cv2.copyTo(conf, valid, conf_out)
         inf = cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ)   # too close / too far pass through
         cv2.copyTo(d, inf, out)
-        cv2.copyTo(np.ones_like(conf_out), inf, conf_out)
+        cv2.copyTo(self._ones(d.shape, np.float32), inf, conf_out)
         return out, conf_out, mu8
+
+    def _ones(self, shape, dtype) -> np.ndarray:
+        key = (shape, np.dtype(dtype))
+        if getattr(self, "_ones_cache", (None,))[0] != key:
+            self._ones_cache = (key, np.ones(shape, dtype))
+        return self._ones_cache[1]
 
 
 class Photometric:
