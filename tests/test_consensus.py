@@ -249,6 +249,15 @@ def test_hovering_averages_over_frames_and_moving_is_exactly_the_single_frame_re
     assert np.array_equal(moved, fresh, equal_nan=True)
 
 
+def test_without_the_guard_hovering_never_moves_a_measurement_farther_either():
+    rng = np.random.default_rng(6)
+    e = Consensus(EnhancerConfig(guard=False))
+    for i in range(6):
+        d = _noisy_plane(rng, sigma=0.02)
+        out = e.enhance(_frame(d, 1.0 + i / 30, still=True)).depth_m
+        assert (out <= d).all()                   # the running mean of earlier frames may be farther
+
+
 def test_hover_off_ignores_still():
     rng = np.random.default_rng(4)
     a, b = Consensus(EnhancerConfig(hover=False)), Consensus(EnhancerConfig())

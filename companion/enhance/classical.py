@@ -13,10 +13,10 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
                   reset on a size change, a time jump or ``reset()``.
 - ``photometric`` the study's first approach done soundly: the SAME denoising and CLAHE applied to
                   both images (so left/right correspondence is kept), then SGBM again.
-- ``consensus``   each measurement averaged with the neighbours within 10 % or 1.5 px of disparity of it (outliers left as
-                  measured), and a hole filled only where its 5x5 neighbourhood is measured and flat
-                  and no depth edge is near, with the nearest value there; while the vehicle is
-                  known still, ``temporal`` first.
+- ``consensus``   each measurement averaged with the neighbours within 10 % or 1.5 px of disparity
+                  of it (outliers left as measured), and a hole filled only where its 5x5
+                  neighbourhood is measured and flat and no depth edge is near, with the nearest
+                  value there; while the vehicle is known still, ``temporal`` first.
 """
 
 from __future__ import annotations
@@ -342,10 +342,13 @@ class Photometric:
 class Consensus:
     """``consensus``: smooth what agrees, fill only what is surrounded and away from depth edges.
 
+    0. Only while the vehicle is known still (``frame.still``, set by the pipeline from its
+       speed and body rate; ``enhancer.hover``): ``temporal`` first, over the last
+       ``temporal_frames`` frames. Moving or unknown, it is reset and skipped.
     1. Each measurement takes the mean, in inverse depth, of the measurements of its 15x15 px that
        lie within ``rel`` of its own value or ``smooth_px`` of disparity (at range the matcher's
-       noise is a fraction of a pixel, far more than ``rel``): all of them where the whole window agrees (a box filter),
-       else itself and those among 32 sampled neighbours (the odd offsets in a checkerboard). Noise
+       noise is a fraction of a pixel, far more than ``rel``): all of them where the whole window
+       agrees (a box filter), else itself and those among 32 sampled neighbours (the odd offsets in a checkerboard). Noise
        on a surface averages out, and a value on the other side of an edge (a thin pole before a
        wall, a mismatch) never enters the mean, so a measurement without agreeing neighbours is left
        exactly as measured. With the sector guard on (``enhancer.guard``, the
@@ -360,9 +363,6 @@ class Consensus:
        more than ``edge_spread`` and ``edge_spread_px``), where the low-light matcher's gross
        errors sit: foreground fattened over the background, a repeated pattern matched at the
        wrong period.
-    0. Only while the vehicle is known still (``frame.still``, set by the pipeline from its
-       speed and body rate; ``enhancer.hover``): ``temporal`` first, over the last
-       ``temporal_frames`` frames. Moving or unknown, it is reset and skipped.
     Parameters were chosen on the training scenes (docs/models.md).
     """
 
@@ -404,7 +404,8 @@ class Consensus:
                                                      for j, dx in enumerate(steps) if (i + j) % 2 == 0]))
         return self._offsets[1]
 
-    def _smooth(self, q: np.ndarray, ys: np.ndarray, xs: np.ndarray, nearer_only: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _smooth(self, q: np.ndarray, ys: np.ndarray, xs: np.ndarray, nearer_only: bool,
+                q_px: float) -> tuple[np.ndarray, np.ndarray]:
         """Range-restricted mean at the measured pixels (ys, xs); returns (new q, changed mask)."""
         r = self.SMOOTH_HALF_PX
         qp = cv2.copyMakeBorder(q, r, r, r, r, cv2.BORDER_CONSTANT, value=0.0)   # holes and border are 0:
@@ -416,10 +417,10 @@ class Consensus:
         diff = qn - qc[:, None]
         np.abs(diff, out=diff)
         tol = qc * np.float32(self.rel)
-        if self._q_px > 0:
-            np.maximum(tol, np.float32(self._q_px), out=tol)
+        if q_px > 0:
+            np.maximum(tol, np.float32(q_px), out=tol)
         ok = diff <= tol[:, None]
-        if self._q_px > 0:
+        if q_px > 0:
             ok &= qn > 0      # a hole (0) is within px of a value at range: it must never count
         qn *= ok
         num = qn.sum(axis=1) + qc
@@ -435,6 +436,8 @@ class Consensus:
             # Hovering: average over frames first (``temporal``). Its bridged holes enter as
             # measurements, and keep their own (lower) confidence in the output.
             depth, t_conf, measured = self._temporal.step(frame)
+            if not self.cfg.guard:    # then nothing else keeps a sector from reading farther than measured
+                cv2.copyTo(cv2.min(depth, frame.depth_m), measured, depth)
             bridged = cv2.bitwise_and(cv2.inRange(depth, _TINY, _FLT_MAX), cv2.bitwise_not(measured))
             frame = frame.with_depth(depth, t_conf)
         else:
@@ -465,9 +468,9 @@ class Consensus:
         win = np.ones(k, np.uint8)
         q_hi, q_lo = cv2.dilate(q, win), cv2.erode(q_meas, win)   # nearest and farthest measured around
         fb = frame.intrinsics.fx * frame.intrinsics.baseline_m       # disparity px = fb * q
-        self._q_px = self.smooth_px / fb if self.smooth_px > 0 and fb > 0 else 0.0
-        if self._q_px > 0:
-            tol = cv2.max(q * np.float32(self.rel), self._q_px)
+        q_px = self.smooth_px / fb if self.smooth_px > 0 and fb > 0 else 0.0    # smooth_px in inverse depth
+        if q_px > 0:
+            tol = cv2.max(q * np.float32(self.rel), q_px)
             uniform = cv2.compare(q_hi, q + tol, cv2.CMP_LE)
             cv2.bitwise_and(uniform, cv2.compare(q_lo, q - tol, cv2.CMP_GE), dst=uniform)
         else:
@@ -487,7 +490,7 @@ class Consensus:
         if edge_pts is not None:
             pts = edge_pts.reshape(-1, 2)                         # (N, 2) x, y
             xs, ys = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
-            mean, changed = self._smooth(q, ys, xs, nearer_only=not self.cfg.guard)
+            mean, changed = self._smooth(q, ys, xs, nearer_only=not self.cfg.guard, q_px=q_px)
             moved = ys[changed] * shape[1] + xs[changed]          # flat indices of the smoothed ones
             out_q.reshape(-1)[moved] = mean[changed]
             keep.reshape(-1)[moved] = 0
