@@ -125,3 +125,20 @@ def test_eval_scores_the_sectors_as_the_daemon_sends_them(tmp_path):
     assert own["sectors"]["unknown_rate"] < raw["sectors"]["unknown_rate"]
     assert own["sectors"]["dangerous"] > raw["sectors"]["dangerous"]
     assert guarded["bands"] == own["bands"]                                     # pixels are the enhancer's own
+
+
+def test_eval_feeds_its_static_sequences_as_still_unless_moving(tmp_path):
+    """The exposures of a Middlebury scene are a static camera: consensus averages them (its hover stage);
+    with --moving it works frame by frame. The first frame of each sequence is the same either way."""
+    (tmp_path / "mb").mkdir()
+    (tmp_path / "mb" / "Adirondack").symlink_to(MB / "Adirondack", target_is_directory=True)   # a train scene
+    runs = {}
+    for frames, flag in ((1, []), (1, ["--moving"]), (3, []), (3, ["--moving"])):
+        out = tmp_path / f"r{frames}{len(flag)}.json"
+        rc = main(["eval", "--model", "consensus", "--data", str(tmp_path / "mb"), "--light", "3",
+                   "--frames", str(frames), "--screen-frames", "0", "--json", str(out), *flag])
+        assert rc == 0
+        runs[frames, bool(flag)] = json.loads(out.read_text())["bands"]
+    assert runs[1, False] == runs[1, True]
+    assert runs[3, False] != runs[3, True]
+    assert runs[3, False]["0-2"]["absrel"] < runs[3, True]["0-2"]["absrel"]    # averaging 3 exposures helps
