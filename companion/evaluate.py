@@ -193,10 +193,13 @@ class Scores:
 
 
 # ------------------------------------------------------------------------------------ data sources
-def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: int, sim_views: int):
+def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: int, sim_views: int,
+                    downscale: int = 1):
     """Yield (scene name, [Sample, ...]) sequences for one --data value (generated lazily)."""
-    from .enhance.data import (MIDDLEBURY_TEST, MIDDLEBURY_TRAIN, is_sim_dataset, load_scene,
+    from .enhance.data import (MIDDLEBURY_TEST, MIDDLEBURY_TRAIN, downscale_scene, is_sim_dataset, load_scene,
                                load_sim_samples, lowlight_sample, scene_folders)
+    if downscale != 1 and (spec.startswith("sim:") or is_sim_dataset(Path(spec))):
+        raise ConfigError(f"--downscale {downscale}: only for Middlebury scenes, not --data {spec}")
     if spec.startswith("sim:"):
         from .enhance.simdata import POSES, sim_samples
         for k, name in enumerate(n for n in spec[4:].split(",") if n):
@@ -219,7 +222,7 @@ def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: 
     if not folders:
         raise DataError(f"--data '{root}': no Middlebury 2014 scenes (split '{split}') and no simulator pairs")
     for i, folder in enumerate(folders):
-        scene = load_scene(folder)
+        scene = downscale_scene(load_scene(folder), downscale)
         rng = np.random.default_rng([seed, 4241, i])
         yield scene.name, [lowlight_sample(scene, light_lux, rng, t_s=j / 30.0, seq=j) for j in range(frames)]
 
@@ -267,7 +270,7 @@ def _as_hovering(frame, cfg):
 
 def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str = "all", frames: int = 3,
              seed: int = 0, screen_frames: int = 150, sim_views: int = 4, cfg=None, plots: Path | None = None,
-             log=print) -> list[dict]:
+             log=print, downscale: int = 1) -> list[dict]:
     """Run every enhancer in ``names`` over the same frames; returns one result dict per enhancer."""
     from tqdm import tqdm
     from .config import EnhancerConfig
@@ -279,7 +282,7 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
     layouts: dict = {}
     examples: list[tuple[str, object, np.ndarray, list[np.ndarray]]] = []
     for spec in specs:
-        for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, seed, sim_views),
+        for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, seed, sim_views, downscale),
                                     desc=f"eval {spec}", leave=False, disable=None):
             for e in enhancers:
                 e.reset()
@@ -458,6 +461,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--light", type=float, default=3.0, metavar="LUX",
                    help="simulated illumination (Middlebury and sim:NAME; a .npz dataset has its own)")
     p.add_argument("--frames", type=int, default=3, help="exposures per Middlebury scene (a static sequence)")
+    p.add_argument("--downscale", type=int, default=1, metavar="K",
+                   help="Middlebury scenes at 1/K size (1-8): at 3-4 their disparities are the ZED's at 640x360 "
+                        "(a validation of pixel tolerances on real geometry)")
     p.add_argument("--sim-views", type=int, default=4, help="views per simulated scene")
     p.add_argument("--screen-frames", type=int, default=150, help="frames per screen distance; 0 = skip")
     p.add_argument("--seed", type=int, default=0)
@@ -492,6 +498,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("give --model NAME or --all")
     if args.split not in ("all", "train", "test") and not args.split.startswith("scenes:"):
         raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
+    if not 1 <= args.downscale <= 8:
+        raise ConfigError(f"--downscale {args.downscale}: must be 1 to 8")
     if args.light < 0 or not math.isfinite(args.light):
         raise ConfigError(f"--light {args.light}: must be a finite number of lux >= 0")
     cfg = EnhancerConfig(device=args.device, weights_dir=args.weights_dir, guard=not args.no_guard,
@@ -517,7 +525,7 @@ def run(args: argparse.Namespace) -> int:
         sub = plots / f"data{k}" if plots is not None and len(args.data) > 1 else plots
         sections.append((spec, evaluate(names, [spec], args.light, split=args.split, frames=args.frames,
                                         seed=args.seed, screen_frames=0, sim_views=args.sim_views, cfg=cfg,
-                                        plots=sub)))
+                                        plots=sub, downscale=args.downscale)))
     screen = None
     if args.screen_frames > 0:
         screen = evaluate(names, [], args.light, frames=args.frames, seed=args.seed,
@@ -556,7 +564,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_args(args) -> dict:
     return {k: getattr(args, k) for k in ("light", "seed", "frames", "split", "screen_frames", "sim_views",
-                                          "weights_dir", "no_guard", "moving")}
+                                          "weights_dir", "no_guard", "moving", "downscale")}
 
 
 def _command() -> str:
@@ -616,8 +624,8 @@ def results_markdown(args, sections, cmd: str = "") -> str:
               if getattr(args, "moving", False) else
               "the camera known still, as a hovering vehicle's (`DepthFrame.still`: `consensus` averages over "
               "frames, `enhancer.hover`; the simulated views are single frames); ")
-           + "native resolution "
-           "and each scene's own calibration; split "
+           + (f"at 1/{args.downscale} size (`--downscale`) " if getattr(args, "downscale", 1) != 1 else "native resolution ")
+           + "and each scene's own calibration; split "
            f"`{args.split}` (the test scenes are Motorcycle, MotorcycleE, Piano, PianoL, Vintage — never "
            "trained or tuned on)",
            "- simulated: ZED-like 640x360 views of the built-in scenes, poses drawn from seeds disjoint from "

@@ -142,3 +142,21 @@ def test_eval_feeds_its_static_sequences_as_still_unless_moving(tmp_path):
     assert runs[1, False] == runs[1, True]
     assert runs[3, False] != runs[3, True]
     assert runs[3, False]["0-2"]["absrel"] < runs[3, True]["0-2"]["absrel"]    # averaging 3 exposures helps
+
+
+def test_downscaled_middlebury_has_zed_like_disparities_and_its_truth(tmp_path, capsys):
+    from companion.enhance.data import downscale_scene, load_scene, lowlight_sample
+    scene = load_scene(MB / "ArtL")
+    small = downscale_scene(scene, 3)
+    h, w = scene.left_u8.shape
+    assert small.left_u8.shape == small.gt_depth_m.shape == (h // 3, w // 3)
+    assert small.intrinsics.fx == pytest.approx(scene.intrinsics.fx / 3)
+    assert small.intrinsics.fx * small.intrinsics.baseline_m < 70        # the ZED at 640x360: 30 px m
+    assert np.nanmedian(small.gt_depth_m) == pytest.approx(np.nanmedian(scene.gt_depth_m), rel=0.02)
+    # matched clean, the small scene's depth agrees with its truth: intrinsics and search range are right
+    s = lowlight_sample(small, math.inf, np.random.default_rng(0))
+    ok = np.isfinite(s.frame.depth_m) & np.isfinite(s.gt_depth_m)
+    assert ok.mean() > 0.3
+    assert np.median(np.abs(s.frame.depth_m[ok] - s.gt_depth_m[ok]) / s.gt_depth_m[ok]) < 0.05
+    assert main(["eval", "--model", "none", "--data", "sim:yard", "--downscale", "2", "--screen-frames", "0"]) == 2
+    assert "only for Middlebury" in capsys.readouterr().err

@@ -139,6 +139,26 @@ def load_scene(folder: str | Path) -> Scene:
     return Scene(folder.name, left, right_shifted, gt, intr, min_disp, num)
 
 
+def downscale_scene(scene: Scene, k: int) -> Scene:
+    """The scene at 1/k of its size (images by area, ground truth by nearest pixel; focal length and
+    disparity range scaled). Middlebury's fx x baseline is ~180 px m, the ZED's at 640x360 30: at 1/3-1/4
+    size the same scenes have ZED-like disparities, which is what a pixel tolerance acts on."""
+    if k == 1:
+        return scene
+    h, w = scene.left_u8.shape
+    size = (w // k, h // k)
+    if min(size) < 16:
+        raise DataError(f"scene '{scene.name}' is {w}x{h}: too small to downscale by {k}")
+    it = scene.intrinsics
+    intr = Intrinsics(fx=it.fx / k, fy=it.fy / k, cx=(it.cx + 0.5) / k - 0.5, cy=(it.cy + 0.5) / k - 0.5,
+                      width=size[0], height=size[1], baseline_m=it.baseline_m)
+    return Scene(scene.name, cv2.resize(scene.left_u8, size, interpolation=cv2.INTER_AREA),
+                 cv2.resize(scene.right_u8, size, interpolation=cv2.INTER_AREA),
+                 cv2.resize(scene.gt_depth_m, size, interpolation=cv2.INTER_NEAREST), intr,
+                 int(math.floor(scene.min_disparity / k)),
+                 int(math.ceil((scene.num_disparities / k + 2) / 16.0) * 16))
+
+
 def scene_folders(root: str | Path, names: tuple[str, ...] | None = None,
                   exclude: tuple[str, ...] = ()) -> list[Path]:
     """Scene folders under ``root`` (or ``root`` itself if it is a scene), sorted, filtered by name."""
