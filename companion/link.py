@@ -801,7 +801,7 @@ class MavlinkLink:
                 if self._history and t_s <= self._history[-1].t_s:
                     t_s = self._history[-1].t_s + 1e-6  # keep the history ordered
                 rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-                rate = math.sqrt(sum(v * v for v in rates)) if all(math.isfinite(v) for v in rates) else None
+                rate = math.hypot(*rates) if all(math.isfinite(v) for v in rates) else None
                 self._history.append(Attitude(t_s, float(msg.roll), float(msg.pitch), float(msg.yaw), rate))
                 self._st.last_attitude_rx_s = now
                 self._st.attitude_count += 1
@@ -811,7 +811,7 @@ class MavlinkLink:
             t_s = self._map_boot_ms(msg.time_boot_ms, now)
             if all(math.isfinite(x) for x in v):   # no estimate = no sample: never "still"
                 with self._state_lock:
-                    self._speeds.append((t_s, math.sqrt(sum(x * x for x in v))))
+                    self._speeds.append((t_s, math.hypot(*v)))
             return t_s
         if mtype == "SYSTEM_TIME":
             with self._state_lock:

@@ -21,6 +21,7 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
 
 from __future__ import annotations
 
+import functools
 import math
 import cv2
 import numpy as np
@@ -32,6 +33,14 @@ from companion.frame import DepthFrame
 
 _TINY = float(np.finfo(np.float32).smallest_subnormal)   # cv2.inRange(d, _TINY, _FLT_MAX): finite and > 0
 _FLT_MAX = float(np.finfo(np.float32).max)
+
+
+@functools.lru_cache(maxsize=8)
+def _ones(shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+    """A read-only array of ones, the source of masked copies (cv2.copyTo), made once per size."""
+    a = np.ones(shape, dtype)
+    a.flags.writeable = False
+    return a
 
 
 def finite_mask(depth_m: np.ndarray) -> np.ndarray:
@@ -200,10 +209,9 @@ class Temporal:
             self._luts, self._lut_key = (conf, np.where(keep, 255, 0).astype(np.uint8)), key
         return self._luts
 
-    def _dense_update(self, d: np.ndarray, mu8: np.ndarray, n_max: int) -> np.ndarray:
-        """The same update as the sparse one, in whole-image passes: faster once more than 1/8 of the
-        pixels are measured (a lit frame). Every float step is the same float32 operation, so the two
-        agree to the bit. Returns 1 / the new estimate."""
+    def _update(self, d: np.ndarray, mu8: np.ndarray, n_max: int) -> np.ndarray:
+        """One frame into the running estimate, in whole-image OpenCV passes (the per-pixel numpy
+        version took 9.5 ms at 640x360, this ~1.5 ms, to the bit the same). Returns 1 / the estimate."""
         qs, ns = self._q, self._n
         with np.errstate(divide="ignore", invalid="ignore"):
             q = np.float32(1.0) / d
@@ -220,7 +228,7 @@ class Temporal:
             upd += qs
         cv2.subtract(ns, 1, dst=ns)                               # every pixel ages ...
         cv2.copyTo(ns_a, agree, ns)                               # ... an agreeing one counts up,
-        cv2.copyTo(self._ones(ns.shape, np.uint8), new, ns)       # a new one starts again
+        cv2.copyTo(_ones(ns.shape, np.uint8), new, ns)       # a new one starts again
         cv2.copyTo(upd, agree, qs)
         cv2.copyTo(q, new, qs)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -235,8 +243,6 @@ class Temporal:
             self.reset()
         self._last_t = frame.t_s
         n_max = int(self.cfg.temporal_frames)
-        # Only the measured pixels (2-9 % at 3 lux) change their estimate; the rest only age, so at
-        # low light the update is sparse; on a lit frame whole-image passes are faster.
         mu8 = cv2.inRange(d, _TINY, _FLT_MAX)                  # 255 = measured (finite, > 0)
         if self._q is None:
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -246,28 +252,15 @@ class Temporal:
             self._n = cv2.min(mu8, 1)                           # agreeing frames behind the estimate
             depth = np.full(d.shape, np.nan, np.float32)
             cv2.copyTo(d, mu8, depth)
-        elif cv2.countNonZero(mu8) * 8 < d.size:
-            idx = np.flatnonzero(mu8)
-            q_i = np.float32(1.0) / d.reshape(-1)[idx]
-            qs, ns = self._q.reshape(-1), self._n.reshape(-1)
-            qs_i, ns_i = qs[idx], ns[idx]
-            with np.errstate(invalid="ignore"):
-                agree = (ns_i > 0) & (np.abs(q_i - qs_i) <= np.float32(self.rel) * qs_i)
-            ns_a = np.minimum(ns_i.astype(np.float32) + 1.0, np.float32(n_max))
-            cv2.subtract(self._n, 1, dst=self._n)               # every pixel ages (saturating at 0) ...
-            qs[idx] = np.where(agree, qs_i + (q_i - qs_i) / np.maximum(ns_a, np.float32(1.0)), q_i)
-            ns[idx] = np.where(agree, ns_a, 1.0).astype(np.uint8)   # ... a measured one is renewed
-            with np.errstate(divide="ignore", invalid="ignore"):
-                depth = np.float32(1.0) / self._q
         else:
-            depth = self._dense_update(d, mu8, n_max)
+            depth = self._update(d, mu8, n_max)
         # confidence: 1 measured; a hole with k agreeing frames behind it k / N + 0.5 (k >= 2), else
         # nothing (so a hole is bridged from three agreeing frames on, for at most N - 2 frames). Per k
         # from a table: the threshold is then applied exactly as ``finish`` applies it.
         conf_lut, valid_lut = self._tables(n_max)
         conf = cv2.LUT(self._n, conf_lut)
         valid = cv2.LUT(self._n, valid_lut)
-        cv2.copyTo(self._ones(d.shape, np.float32), mu8, conf)
+        cv2.copyTo(_ones(d.shape), mu8, conf)
         cv2.bitwise_or(valid, mu8, dst=valid)
         cv2.bitwise_and(valid, cv2.inRange(depth, _TINY, _FLT_MAX), dst=valid)
         out = np.full(d.shape, np.nan, np.float32)
@@ -276,14 +269,9 @@ class Temporal:
         cv2.copyTo(conf, valid, conf_out)
         inf = cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ)   # too close / too far pass through
         cv2.copyTo(d, inf, out)
-        cv2.copyTo(self._ones(d.shape, np.float32), inf, conf_out)
+        cv2.copyTo(_ones(d.shape), inf, conf_out)
         return out, conf_out, mu8
 
-    def _ones(self, shape, dtype) -> np.ndarray:
-        key = (shape, np.dtype(dtype))
-        if getattr(self, "_ones_cache", (None,))[0] != key:
-            self._ones_cache = (key, np.ones(shape, dtype))
-        return self._ones_cache[1]
 
 
 class Photometric:
@@ -382,17 +370,11 @@ class Consensus:
         self.edge_spread = edge_spread
         self.fill_spread_px = fill_spread_px
         self.edge_spread_px = edge_spread_px
-        self._one: np.ndarray | None = None
         self._offsets: tuple[int, np.ndarray] | None = None      # (padded width, flat offsets)
         self._temporal = Temporal(self.cfg)                       # the hover stage (enhancer.hover)
 
     def reset(self) -> None:
         self._temporal.reset()
-
-    def _ones(self, shape) -> np.ndarray:
-        if self._one is None or self._one.shape != shape:
-            self._one = np.ones(shape, np.float32)
-        return self._one
 
     def _flat_offsets(self, width_padded: int) -> np.ndarray:
         """Flat-index offsets, in a padded image of this width, of the neighbours the mean reads: the
@@ -416,12 +398,9 @@ class Consensus:
         qn = flat[base[:, None] + self._flat_offsets(wp)[None, :]]          # (N, 32)
         diff = qn - qc[:, None]
         np.abs(diff, out=diff)
-        tol = qc * np.float32(self.rel)
-        if q_px > 0:
-            np.maximum(tol, np.float32(q_px), out=tol)
+        tol = np.maximum(qc * np.float32(self.rel), np.float32(q_px))
         ok = diff <= tol[:, None]
-        if q_px > 0:
-            ok &= qn > 0      # a hole (0) is within px of a value at range: it must never count
+        ok &= qn > 0          # a hole (0) is within px of a value at range: it must never count
         qn *= ok
         num = qn.sum(axis=1) + qc
         cnt = np.count_nonzero(ok, axis=1)
@@ -469,13 +448,9 @@ class Consensus:
         q_hi, q_lo = cv2.dilate(q, win), cv2.erode(q_meas, win)   # nearest and farthest measured around
         fb = frame.intrinsics.fx * frame.intrinsics.baseline_m       # disparity px = fb * q
         q_px = self.smooth_px / fb if self.smooth_px > 0 and fb > 0 else 0.0    # smooth_px in inverse depth
-        if q_px > 0:
-            tol = cv2.max(q * np.float32(self.rel), q_px)
-            uniform = cv2.compare(q_hi, q + tol, cv2.CMP_LE)
-            cv2.bitwise_and(uniform, cv2.compare(q_lo, q - tol, cv2.CMP_GE), dst=uniform)
-        else:
-            uniform = cv2.compare(q_hi, q * np.float32(1.0 + self.rel), cv2.CMP_LE)
-            cv2.bitwise_and(uniform, cv2.compare(q_lo, q * np.float32(1.0 - self.rel), cv2.CMP_GE), dst=uniform)
+        tol = cv2.max(q * np.float32(self.rel), q_px)
+        uniform = cv2.compare(q_hi, q + tol, cv2.CMP_LE)
+        cv2.bitwise_and(uniform, cv2.compare(q_lo, q - tol, cv2.CMP_GE), dst=uniform)
         cv2.bitwise_and(uniform, mu8, dst=uniform)
         n_meas = cv2.boxFilter(mu8, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)   # 255 each
         cv2.bitwise_and(uniform, cv2.compare(n_meas, 255.0 * 1.5, cv2.CMP_GE), dst=uniform)   # not alone
@@ -541,7 +516,7 @@ class Consensus:
         conf = np.zeros(shape, np.float32)
         cv2.copyTo(fill_conf, fill, conf)
         inf = cv2.compare(cv2.absdiff(d, 0.0), math.inf, cv2.CMP_EQ)
-        cv2.copyTo(self._ones(shape), cv2.bitwise_or(mu8, inf), conf)
+        cv2.copyTo(_ones(shape), cv2.bitwise_or(mu8, inf), conf)
         with np.errstate(divide="ignore"):
             r = np.float32(1.0) / out_q
         depth = np.full(shape, np.nan, np.float32)
