@@ -3,6 +3,7 @@ is off), fills only inside flat, well-measured neighbourhoods away from depth ed
 unknown."""
 
 import dataclasses
+import math
 import numpy as np
 import pytest
 
@@ -97,6 +98,25 @@ def test_at_range_the_smoothing_tolerance_is_the_matchers_disparity_noise():
     near[:, 40:] = 4.0                            # 3.0 vs 1.2 px: beyond 1.5 px of each other
     out = run(near)
     assert np.allclose(out.depth_m[:, 41:], 4.0, rtol=1e-6) and np.allclose(out.depth_m[:, :39], 10.0, rtol=1e-6)
+
+
+def test_at_range_an_oblique_surface_measured_on_one_side_keeps_its_depth():
+    """fx * baseline = 12 px m; disparity rises 0.06 px a column (a wall seen at an angle: 2.5 px,
+    4.8 m, on the left; 4.9 px, 2.45 m, at column 40; at range, 1.5 px being over a quarter of it).
+    Beside a hole the window's measurements lie on one side of the pixel, and their mean is the depth
+    at their centroid; the plane through them gives the depth at the pixel."""
+    x = np.arange(W, dtype=np.float32)
+    disparity_px = 2.5 + 0.06 * x
+    depth = np.broadcast_to(12.0 / disparity_px, (H, W)).astype(np.float32).copy()
+    truth = depth.copy()
+    depth[:, 41:] = np.nan                        # right of column 40: unmeasured
+    out = run(depth)
+    assert out.depth_m[30, 40] == pytest.approx(truth[30, 40], rel=1e-4)
+    assert np.allclose(out.depth_m[10:50, 10:41], truth[10:50, 10:41], rtol=1e-4)
+    frame = DepthFrame(t_s=0.0, depth_m=depth, intrinsics=INTR)
+    mean = Consensus(EnhancerConfig(), plane_share=math.inf).enhance(frame).depth_m
+    # the mean of columns 33-40 is the depth of column 36.5: 0.21 px less disparity, 4.5 % farther
+    assert mean[30, 40] > 1.04 * truth[30, 40]
 
 
 def test_a_small_hole_in_a_flat_surface_takes_the_nearest_neighbour():

@@ -339,7 +339,11 @@ class Consensus:
        agrees (a box filter), else itself and those among 32 sampled neighbours (the odd offsets in a checkerboard). Noise
        on a surface averages out, and a value on the other side of an edge (a thin pole before a
        wall, a mismatch) never enters the mean, so a measurement without agreeing neighbours is left
-       exactly as measured. With the sector guard on (``enhancer.guard``, the
+       exactly as measured. At range (``smooth_px`` at least ``plane_share`` of the pixel's
+       disparity) a box-averaged pixel takes the value at its own position of the least-squares
+       plane through the window's measurements: there the tolerance admits a span of depths, and on
+       an oblique surface the measurements of a 3-lux window lie lopsided around the pixel, so their
+       mean is the depth at their centroid, not at the pixel. With the sector guard on (``enhancer.guard``, the
        default) the mean is taken as it is; with the guard off it may only move a measurement
        nearer, never farther, because then nothing else keeps a sector from reading farther than
        the camera measured it (docs/models.md).
@@ -361,10 +365,11 @@ class Consensus:
 
     def __init__(self, cfg: EnhancerConfig | None = None, rel: float = 0.10, fill_min: int = 12,
                  fill_spread: float = 0.03, fill_spread_px: float = 0.5, edge_spread: float = 0.15,
-                 edge_spread_px: float = 2.0, smooth_px: float = 1.5) -> None:
+                 edge_spread_px: float = 2.0, smooth_px: float = 1.5, plane_share: float = 0.25) -> None:
         self.cfg = cfg or EnhancerConfig()
         self.rel = rel
         self.smooth_px = smooth_px
+        self.plane_share = plane_share      # math.inf: never
         self.fill_min = fill_min
         self.fill_spread = fill_spread
         self.edge_spread = edge_spread
@@ -408,6 +413,50 @@ class Consensus:
         if nearer_only:
             mean = np.maximum(mean, qc)
         return mean, cnt > 0
+
+    def _plane_at_range(self, q: np.ndarray, mu8: np.ndarray, n_meas: np.ndarray, box_mean: np.ndarray,
+                        q_hi: np.ndarray, q_lo: np.ndarray, where: np.ndarray) -> None:
+        """In place: at the pixels ``where``, ``box_mean`` becomes the value at the pixel of the
+        least-squares plane (in inverse depth) through its 15x15 px's measurements, kept within their
+        range; the mean stays where the fit is ill-posed (fewer than 4, or collinear).
+
+        Chosen on 124 sets of 8 + 8 room/corridor views drawn like the test's (docs/models.md): 10-20 m
+        AbsRel 0.1389 against 0.1445; outdoors (100 park sets) it costs 0.0005-0.0006 at 2-20 m."""
+        pts = cv2.findNonZero(where)
+        if pts is None:
+            return
+        r = self.SMOOTH_HALF_PX
+        h, w = q.shape
+        x0, y0, bw, bh = cv2.boundingRect(pts)
+        xa, ya, xb, yb = max(x0 - r, 0), max(y0 - r, 0), min(x0 + bw + r, w), min(y0 + bh + r, h)
+        pts = pts.reshape(-1, 2)
+        xs, ys = pts[:, 0], pts[:, 1]
+        lx, ly = xs - xa, ys - ya                 # in the region: windows cut at its edge are never read
+        ramp = np.arange(-r, r + 1, dtype=np.float32)
+        ones = np.ones(2 * r + 1, np.float32)
+        m_roi, q_roi = mu8[ya:yb, xa:xb], np.ascontiguousarray(q[ya:yb, xa:xb])
+
+        def window_sum(src, kx, ky, scale=1.0):   # sum over the window of src x kx(dx) x ky(dy)
+            out = cv2.sepFilter2D(src, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+            return out[ly, lx] * np.float32(scale)
+
+        u = 1.0 / 255.0                           # mu8 is 0/255
+        n = n_meas[ys, xs] * np.float32(u)
+        su, sv = window_sum(m_roi, ramp, ones, u), window_sum(m_roi, ones, ramp, u)
+        mean = box_mean[ys, xs]
+        cu, cv_ = su / n, sv / n                  # the measurements' centroid, relative to the pixel
+        suu = window_sum(m_roi, ramp * ramp, ones, u) - n * cu * cu
+        svv = window_sum(m_roi, ones, ramp * ramp, u) - n * cv_ * cv_
+        suv = window_sum(m_roi, ramp, ramp, u) - n * cu * cv_
+        squ = window_sum(q_roi, ramp, ones) - cu * mean * n
+        sqv = window_sum(q_roi, ones, ramp) - cv_ * mean * n
+        det = suu * svv - suv * suv
+        good = (det > 1.0) & (n >= 4)
+        det[~good] = 1.0
+        gu = (svv * squ - suv * sqv) / det        # the plane's slopes, inverse depth per px
+        gv = (suu * sqv - suv * squ) / det
+        plane = np.clip(mean - gu * cu - gv * cv_, q_lo[ys, xs], q_hi[ys, xs])
+        box_mean[ys[good], xs[good]] = plane[good]
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
         bridged = None
@@ -456,6 +505,10 @@ class Consensus:
         cv2.bitwise_and(uniform, cv2.compare(n_meas, 255.0 * 1.5, cv2.CMP_GE), dst=uniform)   # not alone
         box_mean = cv2.divide(cv2.boxFilter(q, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT), n_meas,
                               scale=255.0)
+        if math.isfinite(self.plane_share) and q_px > 0:
+            at_range = cv2.compare(q * np.float32(self.plane_share), float(q_px), cv2.CMP_LE)
+            cv2.bitwise_and(at_range, uniform, dst=at_range)
+            self._plane_at_range(q, mu8, n_meas, box_mean, q_hi, q_lo, at_range)
         if not self.cfg.guard:
             box_mean = cv2.max(box_mean, q)
         out_q = q.copy()
