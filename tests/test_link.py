@@ -118,8 +118,7 @@ def test_mavlink2_is_forced_for_the_whole_process():
 # -- identity, heartbeat --------------------------------------------------------------
 
 def test_learns_sysid_from_the_autopilot_heartbeat_and_ignores_others(peer):
-    link = open_link(peer)
-    try:
+    with open_link(peer) as link:
         # before anything is heard: only a provisional heartbeat, everything else held back
         assert link.send("OBSTACLE_DISTANCE", time_usec=1, sensor_type=4, distances=[65535] * 72, increment=5,
                          min_distance=30, max_distance=2000, increment_f=5.0, angle_offset=0.0, frame=12) is False
@@ -141,13 +140,10 @@ def test_learns_sysid_from_the_autopilot_heartbeat_and_ignores_others(peer):
         assert (hb.get_srcSystem(), hb.get_srcComponent(), hb.type, hb.autopilot, hb.base_mode) == (7, 196, 18, 8, 0)
         # every packet the link wrote was MAVLink 2 framed
         assert all(raw[0] == 0xFD for _, _, raw in peer.got)
-    finally:
-        link.close()
 
 
 def test_system_status_follows_set_system_status(peer):
-    link = open_link(peer, compid=191)
-    try:
+    with open_link(peer, compid=191) as link:
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         link.set_system_status("critical")
@@ -157,27 +153,21 @@ def test_system_status_follows_set_system_status(peer):
         assert hb.system_status == 5 and hb.get_srcComponent() == 191
         with pytest.raises(LinkError, match="system status"):
             link.set_system_status("sleepy")
-    finally:
-        link.close()
 
 
 def test_configured_sysid_ignores_other_vehicles(peer):
-    link = open_link(peer, sysid=3)
-    try:
+    with open_link(peer, sysid=3) as link:
         heartbeat(peer, sysid=7)
         time.sleep(0.3)
         assert not link.status().alive and link.status().sysid == 3
         heartbeat(peer, sysid=3)
         assert link.wait_connected(2.0)
-    finally:
-        link.close()
 
 
 # -- timesync, attitude, requests ---------------------------------------------------------
 
 def test_answers_timesync_requests_and_requests_streams(peer):
-    link = open_link(peer)
-    try:
+    with open_link(peer) as link:
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         peer.send("timesync", tc1=0, ts1=123456789)
@@ -202,15 +192,12 @@ def test_answers_timesync_requests_and_requests_streams(peer):
         while len(link.status().intervals_acked) < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
         assert set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}
-    finally:
-        link.close()
 
 
 def test_attitude_history_interpolates_at_capture_time(peer):
-    link = open_link(peer)
-    stamps = []
-    link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
-    try:
+    with open_link(peer) as link:
+        stamps = []
+        link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         peer.send("attitude", time_boot_ms=1000, roll=0.0, pitch=0.1, yaw=3.1, rollspeed=0, pitchspeed=0, yawspeed=0)
@@ -231,8 +218,6 @@ def test_attitude_history_interpolates_at_capture_time(peer):
         assert link.attitude_at(t2 + 0.5) is None           # then unknown, never extrapolated
         st = link.status()
         assert st.attitude.roll_rad == pytest.approx(0.2, abs=1e-6) and st.attitude_count == 2
-    finally:
-        link.close()
 
 
 def ack_interval_requests(peer, n):
@@ -244,10 +229,9 @@ def ack_interval_requests(peer, n):
 
 
 def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
-    link = open_link(peer)
-    stamps = []
-    link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
-    try:
+    with open_link(peer) as link:
+        stamps = []
+        link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         # asked for LOCAL_POSITION_NED at velocity_hz (after ATTITUDE and SYSTEM_TIME, one at a time)
@@ -276,26 +260,20 @@ def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
         assert link.attitude_at(t2).speed_mps == pytest.approx(0.5, abs=1e-6)
         assert link.attitude_at(t2).rate_rad_s == pytest.approx(0.0, abs=1e-9)
         assert link.attitude_at(t2 + 0.1).speed_mps == pytest.approx(0.5, abs=1e-6)   # within 0.25 s
-    finally:
-        link.close()
 
 
 def test_velocity_is_not_asked_for_when_turned_off(peer):
-    link = open_link(peer, velocity_hz=0.0)
-    try:
+    with open_link(peer, velocity_hz=0.0) as link:
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         ack_interval_requests(peer, 3)
         assert {int(c.param1) for c in peer.of("COMMAND_LONG")} == {30, 2}
-    finally:
-        link.close()
 
 
 def test_distance_sensor_callback_gives_range_samples(peer):
-    link = open_link(peer)
-    samples = []
-    link.on_distance_sensor(samples.append, orientation=25)
-    try:
+    with open_link(peer) as link:
+        samples = []
+        link.on_distance_sensor(samples.append, orientation=25)
         heartbeat(peer, sysid=1)
         link.wait_connected(2.0)
         ds = dict(min_distance=5, max_distance=4000, type=0, id=2, covariance=255)
@@ -308,15 +286,12 @@ def test_distance_sensor_callback_gives_range_samples(peer):
         assert [s.range_cm for s in samples] == [250, None]
         assert samples[0].valid and samples[0].sensor_id == 2 and samples[0].source == "mavlink"
         assert not samples[1].valid
-    finally:
-        link.close()
 
 
 # -- robustness ------------------------------------------------------------------------------
 
 def test_send_errors_are_counted_never_raised(peer):
-    link = open_link(peer, sysid=1)
-    try:
+    with open_link(peer, sysid=1) as link:
         with pytest.raises(LinkError, match="NOT_A_MESSAGE"):
             link.send("NOT_A_MESSAGE")
         with pytest.raises(LinkError, match="DISTANCE_SENSOR"):
@@ -327,8 +302,6 @@ def test_send_errors_are_counted_never_raised(peer):
             link._transport.close()
         assert link.send("HEARTBEAT", type=18, autopilot=8, base_mode=0, custom_mode=0, system_status=4) is False
         assert link.status().send_errors >= 1
-    finally:
-        link.close()
 
 
 def test_garbage_and_a_failing_tap_do_not_stop_the_link(peer):
@@ -339,8 +312,7 @@ def test_garbage_and_a_failing_tap_do_not_stop_the_link(peer):
         if len(calls) == 3:
             raise RuntimeError("recorder bug")
 
-    link = MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}"), tap=tap).open()
-    try:
+    with MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}"), tap=tap).open() as link:
         peer.pump(2.0, until=lambda: peer.addr is not None)
         peer.sock.sendto(b"\xfd\x09\x00\x00garbage-that-is-not-mavlink" * 3, peer.addr)
         heartbeat(peer, sysid=1)
@@ -355,8 +327,6 @@ def test_garbage_and_a_failing_tap_do_not_stop_the_link(peer):
         for _, raw in calls:
             msgs = parser.parse_buffer(raw)
             assert msgs and len(msgs) == 1 and msgs[0].get_type() != "BAD_DATA"
-    finally:
-        link.close()
 
 
 def test_signing_key_must_be_private_and_signs_outgoing(peer, tmp_path):
@@ -366,19 +336,15 @@ def test_signing_key_must_be_private_and_signs_outgoing(peer, tmp_path):
     with pytest.raises(LinkError, match="chmod 600"):
         MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}", signing_key_file=str(key)))
     key.chmod(0o600)
-    link = MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}", signing_key_file=str(key))).open()
-    try:
+    with MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}", signing_key_file=str(key))).open() as link:
         peer.pump(2.0, until=lambda: peer.addr is not None)
         assert peer.got and all(raw[2] & 0x01 for _, _, raw in peer.got)   # MAVLINK_IFLAG_SIGNED
-    finally:
-        link.close()
 
 
 def test_injected_clock_stamps_everything(peer):
     offset = 1000.0
-    link = MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}"),
-                       clock=lambda: time.monotonic() + offset).open()
-    try:
+    with MavlinkLink(LinkConfig(url=f"udpout:127.0.0.1:{peer.port}"),
+                     clock=lambda: time.monotonic() + offset).open() as link:
         peer.pump(2.0, until=lambda: peer.addr is not None)
         heartbeat(peer)
         link.wait_connected(2.0)
@@ -388,8 +354,6 @@ def test_injected_clock_stamps_everything(peer):
             time.sleep(0.01)
         assert link.status().attitude.t_s > offset
         assert 0 <= link.status().heartbeat_age_s < 2.0
-    finally:
-        link.close()
 
 
 def test_threads_stop_on_close(peer):
@@ -410,8 +374,7 @@ def test_tcp_client_talks_and_reconnects_after_the_server_drops_it():
     port = srv.getsockname()[1]
     ap, parser = new_mav(1, 1), new_mav(0, 0)
     hb = bytes(ap.heartbeat_encode(2, 3, 0, 0, 3).pack(ap))
-    link = MavlinkLink(LinkConfig(url=f"tcp:127.0.0.1:{port}")).open()
-    try:
+    with MavlinkLink(LinkConfig(url=f"tcp:127.0.0.1:{port}")).open() as link:
         conn, _ = srv.accept()
         conn.sendall(hb)
         assert link.wait_connected(2.0)
@@ -429,6 +392,4 @@ def test_tcp_client_talks_and_reconnects_after_the_server_drops_it():
         st = link.status()
         assert st.autopilot_heartbeats > n and st.reconnects >= 1 and st.port_errors >= 1
         conn2.close()
-    finally:
-        link.close()
         srv.close()
