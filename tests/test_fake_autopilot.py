@@ -17,6 +17,7 @@ import pytest
 from companion.config import LinkConfig
 from companion.link import MavlinkLink
 from sitl.fake_autopilot import FakeAutopilot, Leg, constant
+from tests.conftest import wait_for
 
 UNSEEN, LO, HI = 65535, 30, 2000
 FOV_INC = 87.0 / 72
@@ -26,15 +27,6 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait(pred, timeout_s=3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture
@@ -94,26 +86,26 @@ def test_full_session(pair):
     assert st.target_sysid == 7 and st.sysid == 7
     assert st.autopilot == flavour
     # ATTITUDE arrives once asked for, at the requested interval
-    assert wait(lambda: link.status().attitude_count > 5)
+    assert wait_for(lambda: link.status().attitude_count > 5)
     assert fake.summary()["streams_hz"] == {"ATTITUDE": 50.0, "SYSTEM_TIME": 1.0}
     assert set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}
     att = link.attitude_at(time.monotonic() - 0.05)
     assert (att.roll_rad, att.pitch_rad, att.yaw_rad) == pytest.approx((0.1, -0.2, 0.3), abs=1e-6)
     # TIMESYNC: a round trip >= 0 and the offset the two clocks really have (same process,
     # same monotonic clock: the autopilot's boot clock is ours minus its boot time)
-    assert wait(lambda: link.status().timesync_samples >= 2)
+    assert wait_for(lambda: link.status().timesync_samples >= 2)
     st = link.status()
     assert st.timesync_rtt_s >= 0
     assert st.timesync_offset_s == pytest.approx(-fake._boot_t0, abs=0.02)
     # ATTITUDE is stamped at its measurement time, mapped through the timesync offset: the
     # autopilot's time_boot_ms (ms-truncated) on our clock, never after its receipt
     n = len(stamps)
-    assert wait(lambda: len(stamps) > n + 5)
+    assert wait_for(lambda: len(stamps) > n + 5)
     for boot_ms, t_s, rx_s in stamps[n + 1:]:
         assert boot_ms * 1e-3 + fake._boot_t0 - 0.002 <= t_s <= rx_s
     # correct messages are judged clean
     send_good_stream(link, flavour, 1.0)
-    assert wait(lambda: len(fake.messages("HEARTBEAT")) >= 4, 4.0)
+    assert wait_for(lambda: len(fake.messages("HEARTBEAT")) >= 4, 4.0)
     # the companion heartbeat, counted over a measured 3 s window
     times = [t for t, _ in fake.messages("HEARTBEAT")]
     in_window = [t for t in times if times[0] <= t <= times[0] + 3.0]
@@ -129,8 +121,8 @@ def test_full_session(pair):
     if flavour == "ardupilot":
         assert prox["sectors_m"][0] == pytest.approx(3.0)
         # ArduPilot echoes its sector 0 back as DISTANCE_SENSOR orientation 0
-        assert wait(lambda: (0, 300) in echoes, 2.0)
-        assert wait(lambda: link.status().proximity_echo_cm[0] == 300, 2.0)
+        assert wait_for(lambda: (0, 300) in echoes, 2.0)
+        assert wait_for(lambda: link.status().proximity_echo_cm[0] == 300, 2.0)
         assert link.status().proximity_echo_cm[4] is None
     else:
         assert prox["bins_cm"][0] == 300 and prox["observed_bins"] == 5
@@ -144,7 +136,7 @@ def test_broken_obstacle_distance_is_reported(pair):
     kw = obstacle_kwargs(fake.flavour, int(time.monotonic() * 1e6))
     kw.update(distances=[0] * 72, increment_f=0.0, frame=0)
     assert link.send("OBSTACLE_DISTANCE", **kw)
-    assert wait(lambda: {"zero-distance", "increment-f", "frame"} <= fake.violation_codes())
+    assert wait_for(lambda: {"zero-distance", "increment-f", "frame"} <= fake.violation_codes())
     if fake.flavour == "px4":
         # frame 0 is taken as north-aligned; increment falls back to the integer one
         assert fake.summary()["proximity"]["observed_bins"] > 0
@@ -157,22 +149,22 @@ def test_wrong_sysid_is_reported(pair):
     time.sleep(1.5)
     assert not link.status().alive
     # ... and the autopilot sees a stranger's heartbeat
-    assert wait(lambda: "wrong-sysid" in fake.violation_codes(), 3.0)
+    assert wait_for(lambda: "wrong-sysid" in fake.violation_codes(), 3.0)
 
 
 @pytest.mark.parametrize("pair", [("ardupilot", 1, {"link_timeout_s": 1.0}, {})], indirect=True)
 def test_reboot_is_survived_and_streams_are_asked_again(pair):
     fake, link = pair
     assert link.wait_connected(3.0)
-    assert wait(lambda: link.status().attitude_count > 0)
+    assert wait_for(lambda: link.status().attitude_count > 0)
     boot_before = link.status().time_boot_ms
     fake.reboot(down_s=1.5)
-    assert wait(lambda: not link.status().alive, 3.0)
-    assert wait(lambda: link.status().alive, 4.0)
+    assert wait_for(lambda: not link.status().alive, 3.0)
+    assert wait_for(lambda: link.status().alive, 4.0)
     # the rebooted autopilot forgot the intervals; the link asks again and ATTITUDE flows
-    assert wait(lambda: "ATTITUDE" in fake.summary()["streams_hz"], 4.0)
+    assert wait_for(lambda: "ATTITUDE" in fake.summary()["streams_hz"], 4.0)
     n = link.status().attitude_count
-    assert wait(lambda: link.status().attitude_count > n + 5)
+    assert wait_for(lambda: link.status().attitude_count > n + 5)
     assert link.status().time_boot_ms < boot_before + 1000
     assert link.status().reboots == 1
     assert fake.violations() == []
@@ -183,12 +175,12 @@ def test_sysid_change_and_silence(pair):
     fake, link = pair
     assert link.wait_connected(3.0)
     fake.silence(1.5)
-    assert wait(lambda: not link.status().alive, 3.0)
-    assert wait(lambda: link.status().alive, 3.0)
+    assert wait_for(lambda: not link.status().alive, 3.0)
+    assert wait_for(lambda: link.status().alive, 3.0)
     fake.set_sysid(9)
-    assert wait(lambda: link.status().target_sysid == 9, 4.0)
+    assert wait_for(lambda: link.status().target_sysid == 9, 4.0)
     assert link.status().sysid == 9
-    assert wait(lambda: any(m.get_srcSystem() == 9 for _, m in fake.messages("HEARTBEAT")), 2.0)
+    assert wait_for(lambda: any(m.get_srcSystem() == 9 for _, m in fake.messages("HEARTBEAT")), 2.0)
 
 
 @pytest.mark.parametrize("pair", [("ardupilot", 1, {}, {})], indirect=True)
@@ -197,9 +189,9 @@ def test_garbage_on_the_line_degrades_nothing_but_counters(pair):
     assert link.wait_connected(3.0)
     for _ in range(5):
         fake.inject_garbage(200)
-    assert wait(lambda: link.status().rx_errors >= 1)
+    assert wait_for(lambda: link.status().rx_errors >= 1)
     hb = link.status().autopilot_heartbeats
-    assert wait(lambda: link.status().autopilot_heartbeats > hb, 2.5)
+    assert wait_for(lambda: link.status().autopilot_heartbeats > hb, 2.5)
     assert all(t.is_alive() for t in link._threads)
 
 
@@ -238,7 +230,7 @@ def test_without_timesync_replies_attitude_is_stamped_on_receipt(pair):
     stamps = []
     link.on_message("ATTITUDE", lambda msg, t_s: stamps.append((t_s, time.monotonic())))
     assert link.wait_connected(3.0)
-    assert wait(lambda: len(stamps) > 10)
+    assert wait_for(lambda: len(stamps) > 10)
     st = link.status()
     assert st.timesync_offset_s is None and st.timesync_samples == 0
     assert all(rx - 0.05 <= t_s <= rx for t_s, rx in stamps)
@@ -250,9 +242,9 @@ def test_a_lossy_link_keeps_working(pair):
     fake, link = pair
     fake.faults["drop_tx_fraction"] = 0.3          # the autopilot's packets are lost 30 % of the time
     assert link.wait_connected(4.0)
-    assert wait(lambda: link.status().attitude_count > 20, 4.0)
+    assert wait_for(lambda: link.status().attitude_count > 20, 4.0)
     # lost acknowledgements are made up for by asking again
-    assert wait(lambda: set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}, 5.0)
+    assert wait_for(lambda: set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}, 5.0)
     assert link.status().alive
 
 
@@ -264,8 +256,8 @@ def test_link_listening_and_autopilot_speaking_first():
     try:
         assert link.wait_connected(3.0)
         assert link.status().target_sysid == 2
-        assert wait(lambda: link.status().attitude_count > 0)
-        assert wait(lambda: fake.count("HEARTBEAT") >= 1, 2.5)
+        assert wait_for(lambda: link.status().attitude_count > 0)
+        assert wait_for(lambda: fake.count("HEARTBEAT") >= 1, 2.5)
         assert fake.violations() == []
     finally:
         fake.stop()
@@ -311,7 +303,7 @@ def test_without_obstacle_data_ardupilot_flies_on_and_px4_holds():
         fake = FakeAutopilot(f"udpin:127.0.0.1:{port}", flavour=flavour, mission=[Leg(1.5, 2.0)],
                              clearance=lambda ned: wall_x_m - ned[0]).start()
         try:
-            assert wait(lambda: fake.flight()["mission_done"], 4.0)
+            assert wait_for(lambda: fake.flight()["mission_done"], 4.0)
             outcomes[flavour] = fake.flight()
         finally:
             fake.stop()

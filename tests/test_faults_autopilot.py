@@ -14,6 +14,7 @@ import time
 from companion.daemon import build
 from companion.link import mavlink2, new_mav
 from sitl.fake_autopilot import FakeAutopilot
+from tests.conftest import wait_for
 from tests.test_daemon import free_port, sim_cfg
 
 UINT16_MAX = 65535
@@ -30,15 +31,6 @@ def informative_after(fake, t0, sysid):
     """Receive times of valid, informative OBSTACLE_DISTANCE from ``sysid`` received at or after t0."""
     return [t for t, m in fake.messages("OBSTACLE_DISTANCE")
             if t >= t0 and m.get_srcSystem() == sysid and any(v != UINT16_MAX for v in m.distances)]
-
-
-def wait_for(pred, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 def stages_alive(daemon):

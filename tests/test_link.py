@@ -13,6 +13,7 @@ import pytest
 from companion.config import LinkConfig
 from companion.errors import LinkError
 from companion.link import MavlinkLink, new_mav, parse_url
+from tests.conftest import wait_for
 
 
 class Peer:
@@ -188,25 +189,27 @@ def test_answers_timesync_requests_and_requests_streams(peer):
         st_req = [c for c in peer.of("COMMAND_LONG") if int(c.param1) == 2]
         assert st_req and st_req[0].param2 == pytest.approx(1e6)
         peer.send("command_ack", command=511, result=0)
-        deadline = time.monotonic() + 1
-        while len(link.status().intervals_acked) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: len(link.status().intervals_acked) >= 2, 1)
         assert set(link.status().intervals_acked) == {"ATTITUDE", "SYSTEM_TIME"}
+
+
+def connected_attitude_stamps(link, peer) -> list[float]:
+    """Connect the link to the peer as autopilot; the list fills with each ATTITUDE's receive time."""
+    stamps: list[float] = []
+    link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
+    heartbeat(peer, sysid=1)
+    link.wait_connected(2.0)
+    return stamps
 
 
 def test_attitude_history_interpolates_at_capture_time(peer):
     with open_link(peer) as link:
-        stamps = []
-        link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
-        heartbeat(peer, sysid=1)
-        link.wait_connected(2.0)
+        stamps = connected_attitude_stamps(link, peer)
         peer.send("attitude", time_boot_ms=1000, roll=0.0, pitch=0.1, yaw=3.1, rollspeed=0, pitchspeed=0, yawspeed=0)
         time.sleep(0.05)
         peer.send("attitude", time_boot_ms=1050, roll=0.2, pitch=0.3, yaw=-3.1, rollspeed=0, pitchspeed=0,
                   yawspeed=0)
-        deadline = time.monotonic() + 2
-        while len(stamps) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: len(stamps) >= 2, 2)
         t1, t2 = stamps
         assert t2 > t1
         mid = link.attitude_at((t1 + t2) / 2)
@@ -230,10 +233,7 @@ def ack_interval_requests(peer, n):
 
 def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
     with open_link(peer) as link:
-        stamps = []
-        link.on_message("ATTITUDE", lambda msg, t_s: stamps.append(t_s))
-        heartbeat(peer, sysid=1)
-        link.wait_connected(2.0)
+        stamps = connected_attitude_stamps(link, peer)
         # asked for LOCAL_POSITION_NED at velocity_hz (after ATTITUDE and SYSTEM_TIME, one at a time)
         ack_interval_requests(peer, 3)
         asked = {int(c.param1): c.param2 for c in peer.of("COMMAND_LONG")}
@@ -243,9 +243,7 @@ def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
         peer.pump(0.05)
         peer.send("attitude", time_boot_ms=1050, roll=0.0, pitch=0.0, yaw=0.0, rollspeed=0.0, pitchspeed=0.0,
                   yawspeed=0.0)
-        deadline = time.monotonic() + 2
-        while len(stamps) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: len(stamps) >= 2, 2)
         t1, t2 = stamps
         mid = link.attitude_at((t1 + t2) / 2)
         assert mid.rate_rad_s == pytest.approx(0.05, abs=1e-6)   # the larger of the two around it
@@ -253,10 +251,7 @@ def test_attitude_carries_body_rate_and_the_velocity_that_says_still(peer):
         peer.send("local_position_ned", time_boot_ms=1040, x=1.0, y=2.0, z=-1.0, vx=0.3, vy=0.4, vz=0.0)
         peer.send("local_position_ned", time_boot_ms=1045, x=1.0, y=2.0, z=-1.0, vx=float("nan"),
                   vy=0.0, vz=0.0)    # an autopilot without an estimate: no sample
-        deadline = time.monotonic() + 2
-        while link.attitude_at(t2) is not None and link.attitude_at(t2).speed_mps is None \
-                and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: link.attitude_at(t2) is None or link.attitude_at(t2).speed_mps is not None, 2)
         assert link.attitude_at(t2).speed_mps == pytest.approx(0.5, abs=1e-6)
         assert link.attitude_at(t2).rate_rad_s == pytest.approx(0.0, abs=1e-9)
         assert link.attitude_at(t2 + 0.1).speed_mps == pytest.approx(0.5, abs=1e-6)   # within 0.25 s
@@ -280,9 +275,7 @@ def test_distance_sensor_callback_gives_range_samples(peer):
         peer.send("distance_sensor", time_boot_ms=10, current_distance=250, orientation=25, signal_quality=90, **ds)
         peer.send("distance_sensor", time_boot_ms=20, current_distance=300, orientation=0, signal_quality=90, **ds)
         peer.send("distance_sensor", time_boot_ms=30, current_distance=0, orientation=25, signal_quality=1, **ds)
-        deadline = time.monotonic() + 2
-        while len(samples) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: len(samples) >= 2, 2)
         assert [s.range_cm for s in samples] == [250, None]
         assert samples[0].valid and samples[0].sensor_id == 2 and samples[0].source == "mavlink"
         assert not samples[1].valid
@@ -349,9 +342,7 @@ def test_injected_clock_stamps_everything(peer):
         heartbeat(peer)
         link.wait_connected(2.0)
         peer.send("attitude", time_boot_ms=5, roll=0.0, pitch=0.0, yaw=0.0, rollspeed=0, pitchspeed=0, yawspeed=0)
-        deadline = time.monotonic() + 2
-        while link.status().attitude is None and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: link.status().attitude is not None, 2)
         assert link.status().attitude.t_s > offset
         assert 0 <= link.status().heartbeat_age_s < 2.0
 
@@ -386,9 +377,7 @@ def test_tcp_client_talks_and_reconnects_after_the_server_drops_it():
         n = link.status().autopilot_heartbeats
         conn2, _ = srv.accept()                        # ... and the link comes back by itself
         conn2.sendall(hb)
-        deadline = time.monotonic() + 2
-        while link.status().autopilot_heartbeats <= n and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_for(lambda: link.status().autopilot_heartbeats > n, 2)
         st = link.status()
         assert st.autopilot_heartbeats > n and st.reconnects >= 1 and st.port_errors >= 1
         conn2.close()

@@ -11,6 +11,7 @@ import pytest
 
 from companion.config import LinkConfig
 from companion.link import MavlinkLink, new_mav
+from tests.conftest import wait_for
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs POSIX pseudo-terminals")
 
@@ -61,13 +62,6 @@ def obstacle_kwargs(t_us):
                 increment_f=5.0, angle_offset=0.0, frame=12)
 
 
-def wait(pred, timeout_s=3.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end and not pred():
-        time.sleep(0.01)
-    return pred()
-
-
 def test_heartbeats_and_obstacle_distance_both_ways_over_a_pty():
     m = Master()
     link = MavlinkLink(LinkConfig(url=f"{m.slave_name},921600")).open()
@@ -78,7 +72,7 @@ def test_heartbeats_and_obstacle_distance_both_ways_over_a_pty():
         time.sleep(0.3)
         assert not m.pump(0.2, lambda: bool(m.got))
         m.heartbeat()
-        assert wait(lambda: link.status().alive)
+        assert wait_for(lambda: link.status().alive)
         assert link.status().autopilot == "ardupilot" and link.status().target_sysid == 1
         # companion -> autopilot: heartbeat and OBSTACLE_DISTANCE, MAVLink 2, extension fields intact
         kw = obstacle_kwargs(123456789)
@@ -92,7 +86,7 @@ def test_heartbeats_and_obstacle_distance_both_ways_over_a_pty():
         assert all(raw[0] == 0xFD for _, raw in m.got)
         # autopilot -> companion: OBSTACLE_DISTANCE (e.g. relayed from another sensor) decodes whole
         m.send("obstacle_distance", **obstacle_kwargs(42))
-        assert wait(lambda: bool(got))
+        assert wait_for(lambda: bool(got))
         assert got[0].time_usec == 42 and list(got[0].distances) == kw["distances"]
         assert link.status().rx_errors == 0
     finally:
@@ -109,18 +103,18 @@ def test_serial_port_lost_and_back_is_reopened(tmp_path):
     m2 = None
     try:
         m1.heartbeat()
-        assert wait(lambda: link.status().alive)
+        assert wait_for(lambda: link.status().alive)
         m1.close()                                   # hang up: reads on the slave fail
-        assert wait(lambda: link.status().port_errors >= 1)
+        assert wait_for(lambda: link.status().port_errors >= 1)
         # a send while the port is gone is counted, not raised
         link.send("HEARTBEAT", type=18, autopilot=8, base_mode=0, custom_mode=0, system_status=5)
         m2 = Master()                                # the device returns, same path
         dev.unlink()
         os.symlink(m2.slave_name, dev)
-        assert wait(lambda: link.status().reconnects >= 1, 8.0)
+        assert wait_for(lambda: link.status().reconnects >= 1, 8.0)
         before = link.status().autopilot_heartbeats
         m2.heartbeat()
-        assert wait(lambda: link.status().autopilot_heartbeats > before)
+        assert wait_for(lambda: link.status().autopilot_heartbeats > before)
         assert m2.pump(3.0, lambda: bool(m2.of("HEARTBEAT")))
         assert all(t.is_alive() for t in link._threads)
     finally:
