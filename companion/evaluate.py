@@ -10,6 +10,8 @@ DIR is a folder of Middlebury 2014 scenes (real images darkened with the simulat
 native size), a folder of simulator ``.npz`` pairs, or ``sim:NAME[,NAME]`` (ray-cast ZED views of
 sitl/scenes at poses drawn from ``--seed``). Every scene is fed to an enhancer as a short static
 sequence of ``--frames`` exposures (the enhancer is reset between scenes) and every frame is scored.
+``--draws N`` repeats the data at N seeds from ``--seed`` and pools them, keeping each draw's sums:
+the validation the defaults are chosen on (docs/validation.md; the test data is seed 0).
 
 Metrics (all pooled over pixels / sectors of every frame):
 - per true-depth band (0-2, 2-5.5, 5.5-10, 10-20 m): AbsRel, RMSE (m), delta<1.25, coverage (share of
@@ -183,13 +185,47 @@ class Scores:
     by_depth: ErrByDepth = field(default_factory=ErrByDepth)
     seconds: float = 0.0
     frames: int = 0
+    draws: list[dict] = field(default_factory=list)     # per draw (--draws): its own band sums
+
+    def mark(self) -> tuple[dict[str, BandSums], int]:
+        """The running sums now; ``close_draw`` takes the difference."""
+        return {k: dataclasses.replace(v) for k, v in self.bands.items()}, self.sectors.dangerous
+
+    def close_draw(self, seed: int, start: tuple[dict[str, BandSums], int]) -> None:
+        bands0, dangerous0 = start
+        self.draws.append({"seed": seed, "dangerous": self.sectors.dangerous - dangerous0, "bands": {
+            k: {"pixels": v.pixels - bands0[k].pixels, "covered": v.covered - bands0[k].covered,
+                "abs_rel_sum": v.abs_rel - bands0[k].abs_rel} for k, v in self.bands.items()}})
 
     def result(self) -> dict:
-        return {"model": self.model, "bands": {k: v.result() for k, v in self.bands.items()},
-                "sectors": self.sectors.result(),
-                "screen": [self.screen[d].result(d) for d in sorted(self.screen)],
-                "ms_per_frame": 1000.0 * self.seconds / self.frames if self.frames else None,
-                "frames": self.frames}
+        out = {"model": self.model, "bands": {k: v.result() for k, v in self.bands.items()},
+               "sectors": self.sectors.result(),
+               "screen": [self.screen[d].result(d) for d in sorted(self.screen)],
+               "ms_per_frame": 1000.0 * self.seconds / self.frames if self.frames else None,
+               "frames": self.frames}
+        if len(self.draws) > 1:
+            out["draws"] = self.draws
+        return out
+
+
+def compare_draws(a: list[dict], b: list[dict], band: str, n_boot: int = 2000, seed: int = 0) -> dict:
+    """Enhancer ``a`` against ``b`` over the same draws (``Scores.draws``), in one band.
+
+    ``wins``: draws where a's AbsRel is below b's, of ``n`` draws where both cover some of the band;
+    ``diff``: pooled AbsRel(a) - AbsRel(b) over those draws; ``ci95``: its 2.5 and 97.5 percentiles
+    when the draws are resampled with replacement (a bootstrap over draws, not pixels: the errors of
+    one view come in patches, so its pixels are not independent)."""
+    pairs = [(x["bands"][band], y["bands"][band]) for x, y in zip(a, b)
+             if x["bands"][band]["covered"] and y["bands"][band]["covered"]]
+    if not pairs:
+        return {"n": 0, "wins": 0, "diff": None, "ci95": None}
+    sa, ca, sb, cb = (np.array([p[i][k] for p in pairs], np.float64) for i, k in
+                      ((0, "abs_rel_sum"), (0, "covered"), (1, "abs_rel_sum"), (1, "covered")))
+    wins = int(np.sum(sa / ca < sb / cb))
+    idx = np.random.default_rng(seed).integers(0, len(pairs), (n_boot, len(pairs)))
+    boot = sa[idx].sum(1) / ca[idx].sum(1) - sb[idx].sum(1) / cb[idx].sum(1)
+    return {"n": len(pairs), "wins": wins, "diff": float(sa.sum() / ca.sum() - sb.sum() / cb.sum()),
+            "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]}
 
 
 # ------------------------------------------------------------------------------------ data sources
@@ -270,8 +306,11 @@ def _as_hovering(frame, cfg):
 
 def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str = "all", frames: int = 3,
              seed: int = 0, screen_frames: int = 150, sim_views: int = 4, cfg=None, plots: Path | None = None,
-             log=print, downscale: int = 1) -> list[dict]:
-    """Run every enhancer in ``names`` over the same frames; returns one result dict per enhancer."""
+             log=print, downscale: int = 1, draws: int = 1) -> list[dict]:
+    """Run every enhancer in ``names`` over the same frames; returns one result dict per enhancer.
+
+    ``draws`` > 1 repeats the data at seeds seed, seed + 1, ...: new poses for sim:NAME, new noise for
+    Middlebury. Everything is pooled, and each result also keeps each draw's band sums ("draws")."""
     from tqdm import tqdm
     from .config import EnhancerConfig
     from .enhance import make_enhancer
@@ -281,9 +320,11 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
     scores = [Scores(n) for n in names]
     layouts: dict = {}
     examples: list[tuple[str, object, np.ndarray, list[np.ndarray]]] = []
-    for spec in specs:
-        for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, seed, sim_views, downscale),
-                                    desc=f"eval {spec}", leave=False, disable=None):
+    for spec, draw_seed in ((sp, seed + k) for sp in specs for k in range(draws)):
+        starts = [sc.mark() for sc in scores]
+        for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, draw_seed, sim_views, downscale),
+                                    desc=f"eval {spec}" + (f" seed {draw_seed}" if draws > 1 else ""), leave=False,
+                                    disable=None):
             for e in enhancers:
                 e.reset()
             for j, sample in enumerate(seq):
@@ -303,8 +344,10 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
                         pred_cm = guard_distances(pred_cm, camera_cm)
                     sc.sectors.add(pred_cm, true_cm, max_cm)
                     outs.append(out.depth_m)
-                if j == len(seq) - 1 and plots is not None:
+                if j == len(seq) - 1 and plots is not None and draw_seed == seed:
                     examples.append((scene_name, sample, sample.gt_depth_m, outs))
+        for sc, start in zip(scores, starts):
+            sc.close_draw(draw_seed, start)
     if screen_frames > 0:
         for d, _true, gen in tqdm(screen_sequences(light_lux, screen_frames, seed), total=len(SCREEN_DISTANCES_M),
                                   desc="screen protocol", leave=False, disable=None):
@@ -467,6 +510,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim-views", type=int, default=4, help="views per simulated scene")
     p.add_argument("--screen-frames", type=int, default=150, help="frames per screen distance; 0 = skip")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--draws", type=int, default=1, metavar="N",
+                   help="repeat the data at seeds SEED .. SEED+N-1 (new poses, new noise) and pool them; also "
+                        "counts the draws each enhancer wins and a bootstrap interval over draws (validation: "
+                        "start at 101, the test is seed 0)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--weights-dir", default="", help="folder with manifest.json and weights (default models/)")
@@ -498,6 +545,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("give --model NAME or --all")
     if args.split not in ("all", "train", "test") and not args.split.startswith("scenes:"):
         raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
+    if args.draws < 1:
+        raise ConfigError(f"--draws {args.draws}: must be 1 or more")
     if not 1 <= args.downscale <= 8:
         raise ConfigError(f"--downscale {args.downscale}: must be 1 to 8")
     if args.light < 0 or not math.isfinite(args.light):
@@ -525,7 +574,7 @@ def run(args: argparse.Namespace) -> int:
         sub = plots / f"data{k}" if plots is not None and len(args.data) > 1 else plots
         sections.append((spec, evaluate(names, [spec], args.light, split=args.split, frames=args.frames,
                                         seed=args.seed, screen_frames=0, sim_views=args.sim_views, cfg=cfg,
-                                        plots=sub, downscale=args.downscale)))
+                                        plots=sub, downscale=args.downscale, draws=args.draws)))
     screen = None
     if args.screen_frames > 0:
         screen = evaluate(names, [], args.light, frames=args.frames, seed=args.seed,
@@ -548,6 +597,9 @@ def run(args: argparse.Namespace) -> int:
             s = r["sectors"]
             print(f"{r['model']:>13}  {bands}  | sectors err {_fmt(s['mean_error_cm'], 1)} cm, dangerous "
                   f"{_fmt(s['dangerous_rate'], pct=True)}%, false {_fmt(s['false_obstacle_rate'], pct=True)}%")
+        for name, ref, cells in draws_rows(results):
+            print(f"{name:>13}  against {ref}, draws won and pooled AbsRel difference: "
+                  + "; ".join(f"{b}: {c}" for b, c in zip(BANDS, cells)))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         if len(sections) == 1 and len(names) == 1:
@@ -564,7 +616,37 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_args(args) -> dict:
     return {k: getattr(args, k) for k in ("light", "seed", "frames", "split", "screen_frames", "sim_views",
-                                          "weights_dir", "no_guard", "moving", "downscale")}
+                                          "weights_dir", "no_guard", "moving", "downscale", "draws")}
+
+
+def draws_rows(results: list[dict]) -> list[tuple[str, str, list[str]]]:
+    """With --draws: each enhancer against `none` and against the first other enhancer named, per band:
+    draws won (AbsRel lower), of draws compared, and the pooled difference with its 95 % interval."""
+    by = {r["model"]: r for r in results if "draws" in r}
+    refs = [n for n in ("none", next((m for m in by if m != "none"), None)) if n in by]
+    rows = []
+    for ref in refs:
+        for name, r in by.items():
+            if name == ref or name in refs[:refs.index(ref)]:
+                continue
+            cells = []
+            for band in BANDS:
+                c = compare_draws(r["draws"], by[ref]["draws"], band)
+                cells.append(f"{c['wins']}/{c['n']}, {c['diff']:+.4f} [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}]"
+                             if c["n"] else "–")
+            rows.append((name, ref, cells))
+    return rows
+
+
+def draws_table(results: list[dict]) -> list[str]:
+    rows = draws_rows(results)
+    if not rows:
+        return []
+    return (["Over the draws, AbsRel per band: draws won / draws compared, and the pooled difference "
+             "[95 % interval, resampling draws]:", "",
+             "| enhancer | against | " + " | ".join(f"{b} m" for b in BANDS) + " |",
+             "| --- " * (2 + len(BANDS)) + "|"]
+            + [f"| `{n}` | `{ref}` | " + " | ".join(cells) + " |" for n, ref, cells in rows] + [""])
 
 
 def _command() -> str:
@@ -611,15 +693,21 @@ def results_markdown(args, sections, cmd: str = "") -> str:
     from .enhance import default_name
     default = default_name(EnhancerConfig(weights_dir=args.weights_dir))
     guarded = all(r.get("sector_guard") for _spec, results in sections for r in results)
-    out = ["# Results: depth enhancers under simulated low light", "",
-           f"Generated by `{cmd}`; rerun it to refresh (or rewrite this file from docs/results.json with "
-           "`companion eval --from-json docs/results.json --markdown docs/results.md`). Do not edit by "
+    draws = getattr(args, "draws", 1)
+    src = getattr(args, "from_json", None) or getattr(args, "json", None) or "docs/results.json"
+    md = getattr(args, "markdown", None) or "docs/results.md"
+    out = ["# Results: depth enhancers under simulated low light" if draws == 1 else
+           f"# Validation: depth enhancers under simulated low light, {draws} draws pooled", "",
+           f"Generated by `{cmd}`; rerun it to refresh (or rewrite this file from {src} with "
+           f"`companion eval --from-json {src} --markdown {md}`). Do not edit by "
            "hand." if cmd else "",
            "",
            f"- illumination: {args.light:g} lux (the simulator's sensor model, sitl/lowlight.py; one shared "
-           f"auto exposure per pair), seed {args.seed}",
+           f"auto exposure per pair), " + (f"seed {args.seed}" if draws == 1 else
+                                           f"seeds {args.seed} to {args.seed + draws - 1}, pooled (the test "
+                                           "data is seed 0: docs/results.md)"),
            f"- `default` is `{default}` (chosen on training/validation data only, models/manifest.json)",
-           f"- Middlebury: {args.frames} exposures per scene, fed as a static sequence; "
+           (f"- Middlebury: {args.frames} exposures per scene, fed as a static sequence; "
            + ("enhancers not told the camera is still (`--moving`: `consensus` without its hover stage); "
               if getattr(args, "moving", False) else
               "the camera known still, as a hovering vehicle's (`DepthFrame.still`: `consensus` averages over "
@@ -627,14 +715,16 @@ def results_markdown(args, sections, cmd: str = "") -> str:
            + (f"at 1/{args.downscale} size (`--downscale`) " if getattr(args, "downscale", 1) != 1 else "native resolution ")
            + "and each scene's own calibration; split "
            f"`{args.split}` (the test scenes are Motorcycle, MotorcycleE, Piano, PianoL, Vintage — never "
-           "trained or tuned on)",
+           "trained or tuned on)") if any(not sp.startswith("sim:") for sp, _r in sections) else None,
            "- simulated: ZED-like 640x360 views of the built-in scenes, poses drawn from seeds disjoint from "
-           "training's; `yard` was never trained on, `room`/`corridor` were (at other poses)",
+           "training's; `yard` and `park` were never trained on (`park` is for validation only, never in "
+           "docs/results.md), `room`/`corridor` were (at other poses)",
            "- AbsRel / coverage per TRUE-depth band; coverage = share of ground-truth pixels with a finite "
            "output; sector columns: the 72 OBSTACLE_DISTANCE values vs those from true depth "
            "(dangerous = free or farther than truth by > max(10 %, 30 cm) where truth has an obstacle; "
-           "unknown = no data where truth has an obstacle); screen err = mean over distances of the study's "
-           f"screen protocol ({args.screen_frames} frames per distance)",
+           "unknown = no data where truth has an obstacle)" + ("; screen err = mean over distances of the "
+                                                                f"study's screen protocol ({args.screen_frames} "
+                                                                "frames per distance)" if args.screen_frames else ""),
            "- sectors as the daemon sends them: each enhancer's guarded by those of its input depth "
            "(`enhancer.guard`: a sector the input does not observe stays unknown, an observed one may only "
            "come nearer; docs/models.md)" if guarded else
@@ -643,11 +733,15 @@ def results_markdown(args, sections, cmd: str = "") -> str:
            ""]
     for spec, results in sections:
         out += markdown_table(f"{spec} (split {args.split})" if not spec.startswith("sim:") else spec, results)
+        out += draws_table(results)
     if sections and sections[0][1] and sections[0][1][0]["screen"]:
         out += ["### The study's screen protocol (% error of the 5x5 window mean, per distance)", ""]
         out += screen_table(sections[0][1])
-    out += targets_markdown(sections, default)
+    if draws == 1:
+        out += targets_markdown(sections, default)
+    else:
+        out += ["The issue's targets are checked on the test data, in docs/results.md, not on these draws.", ""]
     out += ["Timings (ms/frame) were taken inside this run on 2 CPU cores shared with other jobs, at each "
             "data set's own image size (Middlebury up to 741x497): compare them with each other, not with "
             "the daemon's budget (see docs/models.md for the 640x360 benchmark).", ""]
-    return "\n".join(out) + "\n"
+    return "\n".join(line for line in out if line is not None) + "\n"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from companion.cli import main
-from companion.evaluate import BANDS, SectorSums, ScreenSums, band_metrics, window_mean
+from companion.evaluate import BANDS, SectorSums, ScreenSums, band_metrics, compare_draws, window_mean
 from tests.conftest import SHARED_DATA
 
 MB = SHARED_DATA / "middlebury2014"
@@ -160,3 +160,64 @@ def test_downscaled_middlebury_has_zed_like_disparities_and_its_truth(tmp_path, 
     assert np.median(np.abs(s.frame.depth_m[ok] - s.gt_depth_m[ok]) / s.gt_depth_m[ok]) < 0.05
     assert main(["eval", "--model", "none", "--data", "sim:yard", "--downscale", "2", "--screen-frames", "0"]) == 2
     assert "only for Middlebury" in capsys.readouterr().err
+
+
+def _draw(pixels, covered, abs_rel_sum):
+    return {"seed": 0, "dangerous": 0, "bands": {b: {"pixels": pixels, "covered": covered,
+                                                     "abs_rel_sum": abs_rel_sum} for b in BANDS}}
+
+
+def test_compare_draws_by_hand():
+    # a: AbsRel 0.1, 0.3, 0.2 over 10, 30, 10 covered pixels; b: 0.2, 0.2, 0.2 over 10 each.
+    a = [_draw(100, 10, 1.0), _draw(100, 30, 9.0), _draw(100, 10, 2.0)]
+    b = [_draw(100, 10, 2.0), _draw(100, 10, 2.0), _draw(100, 10, 2.0)]
+    c = compare_draws(a, b, "0-2")
+    assert c["n"] == 3 and c["wins"] == 1                     # only the first draw is below 0.2; the third ties
+    assert c["diff"] == pytest.approx(12.0 / 50 - 6.0 / 30)   # pooled over pixels, not the mean of draws
+    lo, hi = c["ci95"]
+    assert lo <= c["diff"] <= hi and lo < 0 < hi
+    # A draw where either covers nothing in the band is left out, not counted as a loss.
+    c = compare_draws(a + [_draw(100, 0, 0.0)], b + [_draw(100, 5, 1.0)], "0-2")
+    assert c["n"] == 3
+    # The same difference in every draw: the interval is that difference.
+    same = compare_draws([_draw(100, 10, 1.0)] * 4, [_draw(100, 10, 2.0)] * 4, "2-5.5")
+    assert same["wins"] == 4 and same["ci95"] == pytest.approx([-0.1, -0.1]) and same["diff"] == pytest.approx(-0.1)
+    assert compare_draws([_draw(100, 0, 0.0)], [_draw(100, 10, 1.0)], "0-2") == {
+        "n": 0, "wins": 0, "diff": None, "ci95": None}
+
+
+def test_eval_draws_pool_the_seeds_and_keep_each_draw(tmp_path):
+    """--draws 2 --seed 101 is the runs at seeds 101 and 102, pooled; each draw's sums are that run's."""
+    def run(seed, draws, name):
+        out = tmp_path / f"{name}.json"
+        md = tmp_path / f"{name}.md"
+        rc = main(["eval", "--model", "none,consensus", "--data", "sim:room", "--sim-views", "1", "--light", "3",
+                   "--seed", str(seed), "--draws", str(draws), "--screen-frames", "0", "--json", str(out),
+                   "--markdown", str(md)])
+        assert rc == 0
+        (_spec, results), = json.loads(out.read_text())["sections"]
+        return {r["model"]: r for r in results}, md.read_text()
+    one, one_md = run(101, 1, "a")
+    two, _ = run(102, 1, "b")
+    both, both_md = run(101, 2, "ab")
+    assert "draws" not in one["none"] and "Targets" in one_md
+    assert [d["seed"] for d in both["consensus"]["draws"]] == [101, 102]
+    for model in ("none", "consensus"):
+        for band in BANDS:
+            single = [one[model]["bands"][band], two[model]["bands"][band]]
+            per_draw = [d["bands"][band] for d in both[model]["draws"]]
+            assert [d["pixels"] for d in per_draw] == [s["pixels"] for s in single]
+            assert both[model]["bands"][band]["pixels"] == sum(s["pixels"] for s in single)
+            for d, s in zip(per_draw, single):
+                if s["pixels"] and s["absrel"] is not None:
+                    assert d["covered"] == round(s["coverage"] * s["pixels"])
+                    assert d["abs_rel_sum"] / d["covered"] == pytest.approx(s["absrel"])
+        assert sum(d["dangerous"] for d in both[model]["draws"]) == both[model]["sectors"]["dangerous"]
+    # The validation table says what it is, compares over draws, and checks no targets.
+    assert "2 draws pooled" in both_md and "seeds 101 to 102" in both_md
+    assert "| `consensus` | `none` |" in both_md and "Targets (checked" not in both_md
+
+
+def test_eval_refuses_no_draws(capsys):
+    assert main(["eval", "--model", "none", "--data", "sim:room", "--draws", "0"]) == 2
+    assert "--draws 0" in capsys.readouterr().err
