@@ -11,7 +11,8 @@ native size), a folder of simulator ``.npz`` pairs, or ``sim:NAME[,NAME]`` (ray-
 sitl/scenes at poses drawn from ``--seed``). Every scene is fed to an enhancer as a short static
 sequence of ``--frames`` exposures (the enhancer is reset between scenes) and every frame is scored.
 ``--draws N`` repeats the data at N seeds from ``--seed`` and pools them, keeping each draw's sums:
-the validation the defaults are chosen on (docs/validation.md; the test data is seed 0).
+the validation the defaults are chosen on (docs/validation.md; the test data is seed 0). ``--jobs N``
+scores the draws in N processes.
 
 Metrics (all pooled over pixels / sectors of every frame):
 - per true-depth band (0-2, 2-5.5, 5.5-10, 10-20 m): AbsRel, RMSE (m), delta<1.25, coverage (share of
@@ -174,6 +175,12 @@ class ErrByDepth:
         np.add.at(self.err, b[c], np.abs(p[c] - g[c]) / g[c])
 
 
+def _accumulate(dst, src) -> None:
+    """dst += src, field by field (BandSums, SectorSums, ErrByDepth: sums and counts only)."""
+    for f in dataclasses.fields(dst):
+        setattr(dst, f.name, getattr(dst, f.name) + getattr(src, f.name))
+
+
 @dataclass
 class Scores:
     """Everything accumulated for one enhancer."""
@@ -196,6 +203,16 @@ class Scores:
         self.draws.append({"seed": seed, "dangerous": self.sectors.dangerous - dangerous0, "bands": {
             k: {"pixels": v.pixels - bands0[k].pixels, "covered": v.covered - bands0[k].covered,
                 "abs_rel_sum": v.abs_rel - bands0[k].abs_rel} for k, v in self.bands.items()}})
+
+    def absorb(self, other: "Scores") -> None:
+        """Add another process's sums (its draws after ours); the screen protocol is never split."""
+        for k in self.bands:
+            _accumulate(self.bands[k], other.bands[k])
+        _accumulate(self.sectors, other.sectors)
+        _accumulate(self.by_depth, other.by_depth)
+        self.seconds += other.seconds
+        self.frames += other.frames
+        self.draws += other.draws
 
     def result(self) -> dict:
         out = {"model": self.model, "bands": {k: v.result() for k, v in self.bands.items()},
@@ -304,50 +321,94 @@ def _as_hovering(frame, cfg):
     return dataclasses.replace(frame, still=True) if cfg.hover else frame
 
 
+def _score_draw(enhancers, scores: list[Scores], spec: str, draw_seed: int, *, split: str, light_lux: float,
+                frames: int, sim_views: int, downscale: int, cfg, layouts: dict, keep_examples: bool,
+                desc: str) -> list:
+    """Score one draw of one --data value into ``scores`` (and close it as a draw); returns the plot
+    examples (the last frame of each scene) if ``keep_examples``."""
+    from tqdm import tqdm
+    from .geometry import guard_distances
+    examples = []
+    starts = [sc.mark() for sc in scores]
+    for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, draw_seed, sim_views, downscale),
+                                desc=desc, leave=False, disable=None):
+        for e in enhancers:
+            e.reset()
+        for j, sample in enumerate(seq):
+            frame = _as_hovering(sample.frame, cfg)
+            true_cm, max_cm = _sectors(sample.gt_depth_m, sample.frame.intrinsics, layouts)
+            camera_cm = _sectors(sample.frame.depth_m, sample.frame.intrinsics, layouts)[0] if cfg.guard else None
+            outs = []
+            for e, sc in zip(enhancers, scores):
+                t0 = time.perf_counter()
+                out = e.enhance(frame)
+                sc.seconds += time.perf_counter() - t0
+                sc.frames += 1
+                band_metrics(out.depth_m, sample.gt_depth_m, sc.bands)
+                sc.by_depth.add(out.depth_m, sample.gt_depth_m)
+                pred_cm, _ = _sectors(out.depth_m, sample.frame.intrinsics, layouts)
+                if camera_cm is not None:       # what the daemon sends: enhancer.guard (docs/models.md)
+                    pred_cm = guard_distances(pred_cm, camera_cm)
+                sc.sectors.add(pred_cm, true_cm, max_cm)
+                outs.append(out.depth_m)
+            if j == len(seq) - 1 and keep_examples:
+                examples.append((scene_name, sample, sample.gt_depth_m, outs))
+    for sc, start in zip(scores, starts):
+        sc.close_draw(draw_seed, start)
+    return examples
+
+
+_WORKER_ENHANCERS: dict = {}      # per --jobs process: its enhancers, built once (weights load once)
+
+
+def _draw_worker(job: tuple) -> tuple[list[Scores], list]:
+    """One draw in a --jobs process: fresh sums, the process's own enhancers (one torch thread)."""
+    names, cfg, spec, draw_seed, kw = job
+    import torch
+    from .enhance import make_enhancer
+    torch.set_num_threads(1)
+    key = (tuple(names), repr(cfg))
+    if key not in _WORKER_ENHANCERS:
+        _WORKER_ENHANCERS[key] = [make_enhancer(n, cfg) for n in names]
+    scores = [Scores(n) for n in names]
+    examples = _score_draw(_WORKER_ENHANCERS[key], scores, spec, draw_seed, cfg=cfg, layouts={}, desc="", **kw)
+    return scores, examples
+
+
 def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str = "all", frames: int = 3,
              seed: int = 0, screen_frames: int = 150, sim_views: int = 4, cfg=None, plots: Path | None = None,
-             log=print, downscale: int = 1, draws: int = 1) -> list[dict]:
+             log=print, downscale: int = 1, draws: int = 1, jobs: int = 1) -> list[dict]:
     """Run every enhancer in ``names`` over the same frames; returns one result dict per enhancer.
 
     ``draws`` > 1 repeats the data at seeds seed, seed + 1, ...: new poses for sim:NAME, new noise for
-    Middlebury. Everything is pooled, and each result also keeps each draw's band sums ("draws")."""
+    Middlebury. Everything is pooled, and each result also keeps each draw's band sums ("draws").
+    ``jobs`` > 1 scores the draws in that many processes (the same numbers, up to float rounding)."""
     from tqdm import tqdm
     from .config import EnhancerConfig
     from .enhance import make_enhancer
-    from .geometry import guard_distances
     cfg = cfg or EnhancerConfig()
     enhancers = [make_enhancer(n, cfg) for n in names]
     scores = [Scores(n) for n in names]
     layouts: dict = {}
     examples: list[tuple[str, object, np.ndarray, list[np.ndarray]]] = []
-    for spec, draw_seed in ((sp, seed + k) for sp in specs for k in range(draws)):
-        starts = [sc.mark() for sc in scores]
-        for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, draw_seed, sim_views, downscale),
-                                    desc=f"eval {spec}" + (f" seed {draw_seed}" if draws > 1 else ""), leave=False,
-                                    disable=None):
-            for e in enhancers:
-                e.reset()
-            for j, sample in enumerate(seq):
-                frame = _as_hovering(sample.frame, cfg)
-                true_cm, max_cm = _sectors(sample.gt_depth_m, sample.frame.intrinsics, layouts)
-                camera_cm = _sectors(sample.frame.depth_m, sample.frame.intrinsics, layouts)[0] if cfg.guard else None
-                outs = []
-                for e, sc in zip(enhancers, scores):
-                    t0 = time.perf_counter()
-                    out = e.enhance(frame)
-                    sc.seconds += time.perf_counter() - t0
-                    sc.frames += 1
-                    band_metrics(out.depth_m, sample.gt_depth_m, sc.bands)
-                    sc.by_depth.add(out.depth_m, sample.gt_depth_m)
-                    pred_cm, _ = _sectors(out.depth_m, sample.frame.intrinsics, layouts)
-                    if camera_cm is not None:       # what the daemon sends: enhancer.guard (docs/models.md)
-                        pred_cm = guard_distances(pred_cm, camera_cm)
-                    sc.sectors.add(pred_cm, true_cm, max_cm)
-                    outs.append(out.depth_m)
-                if j == len(seq) - 1 and plots is not None and draw_seed == seed:
-                    examples.append((scene_name, sample, sample.gt_depth_m, outs))
-        for sc, start in zip(scores, starts):
-            sc.close_draw(draw_seed, start)
+    kw = dict(split=split, light_lux=light_lux, frames=frames, sim_views=sim_views, downscale=downscale)
+    todo = [(sp, seed + k) for sp in specs for k in range(draws)]
+    if jobs > 1 and len(todo) > 1:
+        import concurrent.futures
+        import multiprocessing
+        # spawn, not fork: a forked copy of a process that already ran torch's thread pool can hang.
+        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            jobs_ = [(names, cfg, sp, ds, dict(kw, keep_examples=plots is not None and ds == seed)) for sp, ds in todo]
+            for part, ex in tqdm(pool.map(_draw_worker, jobs_), total=len(jobs_), desc="eval draws", leave=False,
+                                 disable=None):
+                for sc, other in zip(scores, part):
+                    sc.absorb(other)
+                examples += ex
+    else:
+        for spec, draw_seed in todo:
+            examples += _score_draw(enhancers, scores, spec, draw_seed, cfg=cfg, layouts=layouts,
+                                    keep_examples=plots is not None and draw_seed == seed,
+                                    desc=f"eval {spec}" + (f" seed {draw_seed}" if draws > 1 else ""), **kw)
     if screen_frames > 0:
         for d, _true, gen in tqdm(screen_sequences(light_lux, screen_frames, seed), total=len(SCREEN_DISTANCES_M),
                                   desc="screen protocol", leave=False, disable=None):
@@ -514,6 +575,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="repeat the data at seeds SEED .. SEED+N-1 (new poses, new noise) and pool them; also "
                         "counts the draws each enhancer wins and a bootstrap interval over draws (validation: "
                         "start at 101, the test is seed 0)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="with --draws: score the draws in N processes (one torch thread each; ms/frame then "
+                        "includes their contention)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--weights-dir", default="", help="folder with manifest.json and weights (default models/)")
@@ -547,6 +611,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--split {args.split!r}: must be all, train, test or scenes:NAME,NAME")
     if args.draws < 1:
         raise ConfigError(f"--draws {args.draws}: must be 1 or more")
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs {args.jobs}: must be 1 or more")
     if not 1 <= args.downscale <= 8:
         raise ConfigError(f"--downscale {args.downscale}: must be 1 to 8")
     if args.light < 0 or not math.isfinite(args.light):
@@ -574,7 +640,8 @@ def run(args: argparse.Namespace) -> int:
         sub = plots / f"data{k}" if plots is not None and len(args.data) > 1 else plots
         sections.append((spec, evaluate(names, [spec], args.light, split=args.split, frames=args.frames,
                                         seed=args.seed, screen_frames=0, sim_views=args.sim_views, cfg=cfg,
-                                        plots=sub, downscale=args.downscale, draws=args.draws)))
+                                        plots=sub, downscale=args.downscale, draws=args.draws,
+                                        jobs=args.jobs)))
     screen = None
     if args.screen_frames > 0:
         screen = evaluate(names, [], args.light, frames=args.frames, seed=args.seed,

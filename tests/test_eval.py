@@ -218,6 +218,34 @@ def test_eval_draws_pool_the_seeds_and_keep_each_draw(tmp_path):
     assert "| `consensus` | `none` |" in both_md and "Targets (checked" not in both_md
 
 
-def test_eval_refuses_no_draws(capsys):
+def test_eval_refuses_no_draws_or_jobs(capsys):
     assert main(["eval", "--model", "none", "--data", "sim:room", "--draws", "0"]) == 2
     assert "--draws 0" in capsys.readouterr().err
+    assert main(["eval", "--model", "none", "--data", "sim:room", "--draws", "2", "--jobs", "0"]) == 2
+    assert "--jobs 0" in capsys.readouterr().err
+
+
+def test_eval_draws_in_processes_score_the_same(tmp_path):
+    """--jobs 2 scores each draw in a process of its own: the same numbers as one process, draws in order."""
+    runs = {}
+    for jobs in ("1", "2"):
+        out = tmp_path / f"j{jobs}.json"
+        rc = main(["eval", "--model", "none,consensus", "--data", "sim:room", "--sim-views", "1", "--light", "3",
+                   "--seed", "101", "--draws", "3", "--jobs", jobs, "--screen-frames", "0", "--json", str(out)])
+        assert rc == 0
+        (_spec, results), = json.loads(out.read_text())["sections"]
+        runs[jobs] = {r["model"]: r for r in results}
+    for model in ("none", "consensus"):
+        one, two = runs["1"][model], runs["2"][model]
+        assert [d["seed"] for d in two["draws"]] == [101, 102, 103]
+        assert two["sectors"] == one["sectors"] and two["frames"] == one["frames"]
+        for band in BANDS:
+            a, b = one["bands"][band], two["bands"][band]
+            assert (a["pixels"], a["coverage"]) == (b["pixels"], b["coverage"])
+            assert (a["absrel"] is None) == (b["absrel"] is None)
+            if a["absrel"] is not None:
+                assert b["absrel"] == pytest.approx(a["absrel"], rel=1e-9)
+            for da, db in zip(one["draws"], two["draws"]):
+                assert da["bands"][band]["covered"] == db["bands"][band]["covered"]
+                assert db["bands"][band]["abs_rel_sum"] == pytest.approx(da["bands"][band]["abs_rel_sum"], rel=1e-9)
+        assert two["by_depth"]["coverage"] == one["by_depth"]["coverage"]
