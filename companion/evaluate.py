@@ -387,6 +387,7 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
     from .config import EnhancerConfig
     from .enhance import make_enhancer
     cfg = cfg or EnhancerConfig()
+    # Built here even with --jobs: a wrong name or weights file fails before any process starts.
     enhancers = [make_enhancer(n, cfg) for n in names]
     scores = [Scores(n) for n in names]
     layouts: dict = {}
