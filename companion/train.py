@@ -265,6 +265,8 @@ def train(args: argparse.Namespace, log=print) -> dict:
         raise ConfigError("--epochs, --steps and --batch must be >= 1")
     out = Path(args.out) if args.out else shipped_dir() / f"{args.model}.pt"
     ckpt_path = out.with_suffix(".ckpt")
+    if args.resume and not Path(args.resume).is_file():    # before the minute of rendering, not after
+        raise ModelError(f"checkpoint '{args.resume}' does not exist")
     t0 = time.time()
     train_data, val_data = build_data(args.data, args.seed, args.per_scene, lux, 0.2, log)
     log(f"{len(train_data.depth)} training / {len(val_data.depth)} validation images "

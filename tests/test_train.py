@@ -12,7 +12,7 @@ import torch
 
 from companion.enhance.models import ARCHITECTURES
 from companion.enhance.weights import read_manifest, sha256_file
-from companion.errors import DataError
+from companion.errors import DataError, ModelError
 from companion.train import build_data, configure_parser, loss_fn, random_batch, train
 from tests.conftest import SHARED_DATA
 
@@ -86,3 +86,9 @@ def test_deterministic_resumable_and_shipped_with_card(small_root, tmp_path):
     card = (tmp_path / "a" / "ours.md").read_text()
     assert a["sha256"] in card and "seed 0" in card and "epochs: 2" in card
     json.dumps(a)                                            # the summary is plain JSON
+
+
+def test_a_missing_checkpoint_is_refused_before_any_data_is_read(tmp_path):
+    # --data names a folder that does not exist: were it read first, the error would name the data.
+    with pytest.raises(ModelError, match=r"checkpoint '.*nothere\.ckpt' does not exist"):
+        train(_args(tmp_path / "no-data", tmp_path / "ours.pt", resume=tmp_path / "nothere.ckpt"), log=lambda s: None)
