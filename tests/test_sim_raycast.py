@@ -152,19 +152,24 @@ def test_scene_files_json_and_toml(tmp_path):
         load_scene(tmp_path / "bad.toml")
 
 
-def test_park_validation_scene_is_where_its_file_says():
-    # The outdoor validation scene (docs/models.md): from 1.5 m up at the origin, looking north, the
-    # ground's Z below the centre row follows 1.5 m / tan(angle below the axis), the building stands
-    # 18 m ahead above the horizon, and nothing of the park lies inside the free space its poses use.
+@pytest.mark.parametrize("name, ahead_m", [("park", 18.0), ("street", 16.0)])
+def test_outdoor_scenes_are_where_their_files_say(name, ahead_m):
+    # The outdoor validation (park) and training (street) scenes, docs/models.md: from 1.5 m up at the
+    # origin, looking north, the ground's Z below the centre row follows 1.5 m / tan(angle below the
+    # axis), the building front stands ahead_m away above the horizon, and nothing of the scene lies
+    # inside the free space its poses use, at either end of their yaw range.
     from companion.enhance.simdata import POSES, ZED_640x360, render_pair
-    scene = get_scene("park")
+    from sitl.dataset import POSE_RANGES
+    scene = get_scene(name)
     depth, left, right = render_pair(scene, 0.0, 0.0, 0.0, 1.5)
     k = ZED_640x360
     row = 300
     assert depth[row, 320] == pytest.approx(1.5 * k.fy / (row - k.cy), rel=1e-3)
-    assert depth[150, 320] == pytest.approx(18.0, rel=1e-3)
-    (x0, x1), (y0, y1), _, (h0, _) = POSES["park"]
+    assert depth[150, 320] == pytest.approx(ahead_m, rel=1e-3)
+    assert POSE_RANGES[name] == POSES[name]       # the dataset generator draws from the same free space
+    (x0, x1), (y0, y1), (a0, a1), (h0, _) = POSES[name]
     for x in (x0, x1):
         for y in (y0, y1):
-            d, *_ = render_pair(scene, x, y, 0.0, h0)
-            assert np.nanmin(d[:int(k.cy) - 5]) > 1.0   # above the horizon: no primitive within 1 m
+            for yaw_deg in (a0, 0.0, a1):
+                d, *_ = render_pair(scene, x, y, math.radians(yaw_deg), h0)
+                assert np.nanmin(d[:int(k.cy) - 5]) > 1.0   # above the horizon: no primitive within 1 m
