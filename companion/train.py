@@ -280,8 +280,6 @@ def train(args: argparse.Namespace, log=print) -> dict:
             ck = torch.load(args.resume, map_location=device, weights_only=True)
             model.load_state_dict(ck["model"])
             opt.load_state_dict(ck["optim"])
-        except FileNotFoundError as exc:
-            raise ModelError(f"checkpoint '{args.resume}' does not exist") from exc
         except Exception as exc:
             raise ModelError(f"checkpoint '{args.resume}' cannot be resumed for '{args.model}': {exc}") from exc
         if ck.get("arch") != args.model:
