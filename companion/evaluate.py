@@ -285,7 +285,7 @@ def screen_sequences(light_lux: float, frames: int, seed: int):
     from sitl.lowlight import LowLightCamera
     from sitl.scene import get_scene
     from sitl.stereo import match_depth
-    from .enhance.simdata import ZED_640x360, render_pair
+    from .enhance.simdata import LEVEL_CAMERA_DOWN, ZED_640x360, render_pair
     from .frame import DepthFrame
     scene = get_scene("screen")
     cam = LowLightCamera()
@@ -299,7 +299,7 @@ def screen_sequences(light_lux: float, frames: int, seed: int):
                 left, right, _ = cam.expose_pair(la, ra, light_lux, rng)
                 z = match_depth(left, right, intr.fx, intr.baseline_m)
                 yield DepthFrame(t_s=j / 30.0, depth_m=z, intrinsics=intr, source="sim:screen", seq=j,
-                                 left_grey=left, right_grey=right)
+                                 left_grey=left, right_grey=right, down=LEVEL_CAMERA_DOWN)
         yield d, depth, gen()
 
 

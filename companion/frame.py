@@ -81,11 +81,15 @@ class DepthFrame:
     # Set by the pipeline, never by a source: the vehicle was known to be still at capture
     # (Pipeline.is_still), so an enhancer may average over frames. False = moving or unknown.
     still: bool = False
+    # Set by the pipeline (or a simulator that knows its pose), never by a camera source: the unit
+    # gravity direction in the camera's optical frame at capture, from the vehicle's attitude and the
+    # mount. None = unknown: nothing may assume which way is down.
+    down: tuple[float, float, float] | None = None
 
     def with_depth(self, depth_m: np.ndarray, confidence: np.ndarray | None = None) -> "DepthFrame":
         return DepthFrame(self.t_s, depth_m, self.intrinsics, self.mount, self.source, self.seq,
                           self.left_grey, self.right_grey,
-                          confidence if confidence is not None else self.confidence, self.still)
+                          confidence if confidence is not None else self.confidence, self.still, self.down)
 
 
 @dataclass(frozen=True)
@@ -161,3 +165,9 @@ def body_from_camera(mount: Mount) -> np.ndarray:
 def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     """Body vectors to the yaw-free levelled frame (x forward, z down)."""
     return rot_y(pitch_rad) @ rot_x(roll_rad)
+
+
+def down_in_camera(roll_rad: float, pitch_rad: float, mount: Mount) -> tuple[float, float, float]:
+    """The unit gravity direction in the camera's optical frame, for this attitude and mount."""
+    d = body_from_camera(mount).T @ (level_from_body(roll_rad, pitch_rad).T @ np.array([0.0, 0.0, 1.0]))
+    return (float(d[0]), float(d[1]), float(d[2]))

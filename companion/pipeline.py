@@ -35,7 +35,7 @@ import numpy as np
 
 from . import geometry, messages
 from .config import Config
-from .frame import Attitude, DepthFrame, RangeSample
+from .frame import Attitude, DepthFrame, RangeSample, down_in_camera
 
 from .messages import MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_STANDBY  # noqa: F401 (re-export)
 
@@ -179,7 +179,9 @@ class Pipeline:
         camera_frame = frame
         still = is_still(attitude, self.cfg.enhancer)
         if self.enhancer is not None:
-            frame = self.enhancer.enhance(dataclasses.replace(frame, still=still) if still else frame)
+            # What the vehicle knows and a camera does not: whether it is still, and which way is down.
+            down = down_in_camera(roll, pitch, frame.mount) if attitude is not None else None
+            frame = self.enhancer.enhance(dataclasses.replace(frame, still=still, down=down))
         t1 = time.perf_counter()
         timings["enhance"] = (t1 - t0) * 1e3
 

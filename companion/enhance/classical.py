@@ -16,7 +16,9 @@ below ``EnhancerConfig.confidence_min`` come back NaN).
 - ``consensus``   each measurement averaged with the neighbours within 10 % or 1.5 px of disparity
                   of it (outliers left as measured), and a hole filled only where its 5x5
                   neighbourhood is measured and flat and no depth edge is near, with the nearest
-                  value there; while the vehicle is known still, ``temporal`` first.
+                  value there; while the vehicle is known still, ``temporal`` first; and, where
+                  the attitude says which way is down, the holes left on the ground filled from
+                  the ground plane the measurements show.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 
 from companion.config import EnhancerConfig
 from companion.errors import ConfigError
+from companion.enhance.ground import CONFIDENCE as GROUND_CONFIDENCE, fit_ground, ground_fills
 from companion.frame import DepthFrame
 
 
@@ -355,7 +358,12 @@ class Consensus:
        more than ``edge_spread`` and ``edge_spread_px``), where the low-light matcher's gross
        errors sit: foreground fattened over the background, a repeated pattern matched at the
        wrong period.
-    Parameters were chosen on the training scenes (docs/models.md).
+    3. Where the frame knows which way is down (``frame.down``, from the vehicle's attitude;
+       ``enhancer.ground``), a hole still left takes the depth of the ground plane fitted to the
+       frame's measurements, where ground is measured on all four sides of it within 20 px and
+       nothing standing on the ground is near (companion/enhance/ground.py). At 3 lux the matcher
+       leaves most of a lawn or a floor unmeasured; a plane is what it is.
+    Parameters were chosen on the training scenes (docs/models.md), step 3's on validation draws.
     """
 
     name = "consensus"
@@ -460,6 +468,7 @@ class Consensus:
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
         bridged = None
+        holes = cv2.compare(frame.depth_m, frame.depth_m, cv2.CMP_NE)   # NaN in the input: may be filled
         if frame.still and self.cfg.hover:
             # Hovering: average over frames first (``temporal``). Its bridged holes enter as
             # measurements, and keep their own (lower) confidence in the output.
@@ -473,7 +482,28 @@ class Consensus:
         out = self._spatial(frame)
         if bridged is not None:
             cv2.copyTo(cv2.min(out.confidence, t_conf), bridged, out.confidence)
+        if self.cfg.ground and frame.down is not None and GROUND_CONFIDENCE >= self.cfg.confidence_min:
+            out = self._ground_fill(out, holes)
         return out
+
+    @staticmethod
+    def _ground_fill(out: DepthFrame, holes: np.ndarray) -> DepthFrame:
+        """3. Where the frame knows which way is down (``frame.down``: the pipeline's attitude), the
+        holes still left on the ground take the depth of the frame's ground plane
+        (companion/enhance/ground.py)."""
+        # Fitted to the measurements only: a fill of step 2 is its nearest neighbour's value, which on
+        # the ground is the row below's, nearer.
+        plane = fit_ground(out.depth_m, out.intrinsics, out.down, cv2.compare(out.confidence, 1.0, cv2.CMP_GE))
+        if plane is None:
+            return out
+        cv2.bitwise_and(holes, cv2.compare(out.depth_m, out.depth_m, cv2.CMP_NE), dst=holes)
+        fill, z_ground = ground_fills(out.depth_m, holes, plane, out.intrinsics)
+        if not cv2.countNonZero(fill):
+            return out
+        depth, conf = out.depth_m.copy(), out.confidence.copy()
+        cv2.copyTo(z_ground, fill, depth)
+        conf[fill > 0] = GROUND_CONFIDENCE
+        return out.with_depth(depth, conf)
 
     def _spatial(self, frame: DepthFrame) -> DepthFrame:
         d = np.ascontiguousarray(frame.depth_m, dtype=np.float32)

@@ -27,6 +27,9 @@ POSES = {"room": ((-0.5, 2.0), (-2.0, 2.0), (-45, 45), (0.8, 1.6)),
          "street": ((-3.0, 5.0), (-2.5, 2.5), (-50, 50), (0.8, 3.0))}
 
 
+LEVEL_CAMERA_DOWN = (0.0, 1.0, 0.0)     # gravity in a level camera's optical frame (y down)
+
+
 def world_from_cam(yaw_rad: float) -> np.ndarray:
     """Rotation camera optical (x right, y down, z forward) -> NED world, level camera at ``yaw``."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -58,8 +61,9 @@ def exposed_sample(depth_true: np.ndarray, left_albedo: np.ndarray, right_albedo
     depth = match_depth(left, right, intr.fx, intr.baseline_m)
     gt = depth_true.astype(np.float32, copy=True)
     gt[~np.isfinite(gt) | (gt > max_depth_m) | (gt <= 0)] = np.nan
+    # The simulated camera is level (world_from_cam), as the daemon knows from the autopilot's attitude.
     frame = DepthFrame(t_s=t_s, depth_m=depth, intrinsics=intr, source=f"sim:{name}", seq=seq,
-                       left_grey=left, right_grey=right)
+                       left_grey=left, right_grey=right, down=LEVEL_CAMERA_DOWN)
     return Sample(frame, gt, name)
 
 
