@@ -217,27 +217,46 @@ def test_on_a_real_low_light_scene_it_is_more_accurate_and_covers_more():
 
 
 def test_invariants_on_random_frames_of_any_size():
-    """Random sizes (down to 1x1), holes, too-close/too-far and zero pixels, with and without a baseline:
-    the infinities pass through, nothing comes out at or below 0 m, confidence stays in [0, 1], and with
-    the guard off no measurement moves farther."""
+    """Random sizes (down to 1x1), holes, too-close/too-far and zero pixels, with and without a baseline,
+    some frames a ground seen from a random height and attitude (step 3's ground fills): the infinities
+    pass through, nothing comes out at or below 0 m, confidence stays in [0, 1], and with the guard off
+    no measurement moves farther."""
+    from companion.enhance.ground import CONFIDENCE
     rng = np.random.default_rng(0)
-    for _ in range(150):
+    ground_filled = 0
+    for i in range(150):
         h, w = int(rng.integers(1, 40)), int(rng.integers(1, 60))
-        depth = rng.uniform(0.2, 30.0, (h, w)).astype(np.float32)
+        if i % 3:
+            depth = rng.uniform(0.2, 30.0, (h, w)).astype(np.float32)
+            down = None if i % 3 == 1 else tuple(rng.normal(0, 1, 3) / 3 + np.array([0, 1, 0]))
+        else:                                    # a ground under a camera pitched and rolled at random
+            h, w = int(rng.integers(1, 160)), int(rng.integers(1, 200))
+            n = np.array([0, 1, 0]) + rng.normal(0, 0.2, 3)
+            n /= np.linalg.norm(n)
+            down = tuple(n)
+            v, u = np.mgrid[0:h, 0:w]
+            q = (n[0] * (u - w / 2) + n[1] * (v - h / 2)) / 100.0 + n[2]
+            with np.errstate(divide="ignore"):
+                depth = np.where(q > 0.01, rng.uniform(0.3, 10.0) / q, np.nan).astype(np.float32)
+            depth *= (1 + rng.normal(0, 0.01, (h, w))).astype(np.float32)
+        rare = 0.05 if i % 3 else 0.0002         # a too close within 20 px blocks every ground fill
         depth[rng.random((h, w)) < rng.random()] = np.nan
-        depth[rng.random((h, w)) < 0.05] = np.inf
-        depth[rng.random((h, w)) < 0.05] = -np.inf
-        depth[rng.random((h, w)) < 0.02] = 0.0
+        depth[rng.random((h, w)) < rare] = np.inf
+        depth[rng.random((h, w)) < rare] = -np.inf
+        depth[rng.random((h, w)) < rare / 2.5] = 0.0
         intr = Intrinsics(100.0, 100.0, w / 2, h / 2, w, h, float(rng.choice([0.0, 0.12])))
         measured = np.isfinite(depth) & (depth > 0)
         for guard in (True, False):
-            out = Consensus(EnhancerConfig(guard=guard)).enhance(DepthFrame(t_s=0.0, depth_m=depth, intrinsics=intr))
+            out = Consensus(EnhancerConfig(guard=guard)).enhance(
+                DepthFrame(t_s=0.0, depth_m=depth, intrinsics=intr, down=down))
             assert out.depth_m.shape == depth.shape and out.depth_m.dtype == np.float32
             assert np.array_equal(out.depth_m[np.isinf(depth)], depth[np.isinf(depth)])
             assert not (np.isfinite(out.depth_m) & (out.depth_m <= 0)).any()
             assert ((out.confidence >= 0) & (out.confidence <= 1)).all()
             if not guard:
                 assert (out.depth_m[measured] <= depth[measured]).all()
+            ground_filled += bool(np.isclose(out.confidence, CONFIDENCE).any())
+    assert ground_filled >= 10                   # the ground step did run on some of them
 
 
 # --- the hover stage (enhancer.hover): temporal first, only while the vehicle is known still -----------

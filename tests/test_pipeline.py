@@ -255,9 +255,11 @@ class _Recorder:
 
     def __init__(self):
         self.still = []
+        self.down = []
 
     def enhance(self, f):
         self.still.append(f.still)
+        self.down.append(f.down)
         return f
 
     def reset(self):
@@ -285,3 +287,20 @@ def test_the_enhancer_is_told_still_only_when_speed_and_rate_say_so():
     r3 = core.on_frame(frame(10.2, 3), None, None, now_s=10.205)
     assert rec.still == [True, False, False]
     assert (r1.still, r2.still, r3.still) == (True, False, False)
+
+
+def test_the_enhancer_is_told_which_way_is_down_from_the_attitude_and_the_mount():
+    from companion.frame import Attitude, Mount
+    cfg = load_config(None, {"enhancer.name": "none", "rangefinder.source": "none"})
+    rec = _Recorder()
+    core = Pipeline(cfg, enhancer=rec)
+    core.on_frame(frame(10.0, 1), Attitude(10.0, 0.0, 0.0), None, now_s=10.005)
+    core.on_frame(frame(10.1, 2), Attitude(10.1, 0.0, np.radians(-20.0)), None, now_s=10.105)   # nose down
+    core.on_frame(frame(10.2, 3), None, None, now_s=10.205)
+    tilted = replace(frame(10.3, 4), mount=Mount(pitch_deg=-20.0))                              # camera tilted down
+    core.on_frame(tilted, Attitude(10.3, 0.0, 0.0), None, now_s=10.305)
+    level, nose_down, unknown, mount_down = rec.down
+    np.testing.assert_allclose(level, (0.0, 1.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(nose_down, (0.0, np.cos(np.radians(20)), np.sin(np.radians(20))), atol=1e-12)
+    assert unknown is None                      # no attitude: nothing may assume which way is down
+    np.testing.assert_allclose(mount_down, nose_down, atol=1e-12)
