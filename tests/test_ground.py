@@ -1,6 +1,6 @@
 """Ground-plane fills (companion/enhance/ground.py, step 3 of `consensus`): the plane is found when the
 frame shows ground and only then, holes are filled only between ground measurements and never beside
-something standing on the ground, and the fill is exactly the plane's depth."""
+something standing on the ground, and the fill is the plane's depth, within 1 % of the truth."""
 
 import dataclasses
 import math
@@ -41,7 +41,7 @@ def measured_like_low_light(depth, rng, keep=0.15, noise=0.01):
     return out
 
 
-def test_a_level_ground_is_found_with_its_height_and_horizon():
+def test_a_level_ground_is_found_with_its_height_and_normal():
     rng = np.random.default_rng(0)
     depth = measured_like_low_light(ground_depth(1.5), rng)
     plane = G.fit_ground(depth, INTR, LEVEL)
