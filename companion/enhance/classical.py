@@ -468,7 +468,7 @@ class Consensus:
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
         bridged = None
-        holes = cv2.compare(frame.depth_m, frame.depth_m, cv2.CMP_NE)   # NaN in the input: may be filled
+        depth_in = frame.depth_m          # the camera's, before the hover stage bridges any hole
         if frame.still and self.cfg.hover:
             # Hovering: average over frames first (``temporal``). Its bridged holes enter as
             # measurements, and keep their own (lower) confidence in the output.
@@ -483,7 +483,7 @@ class Consensus:
         if bridged is not None:
             cv2.copyTo(cv2.min(out.confidence, t_conf), bridged, out.confidence)
         if self.cfg.ground and frame.down is not None and GROUND_CONFIDENCE >= self.cfg.confidence_min:
-            out = self._ground_fill(out, holes)
+            out = self._ground_fill(out, cv2.compare(depth_in, depth_in, cv2.CMP_NE))   # NaN in the input
         return out
 
     @staticmethod

@@ -61,10 +61,11 @@ class GroundPlane:
     k: float
     inliers: int            # samples within INLIER_REL / INLIER_PX of it
 
-    def inverse_depth(self, shape: tuple[int, int]) -> np.ndarray:
+    def inverse_depth(self, shape: tuple[int, int], first_row: int = 0) -> np.ndarray:
+        """float32, rows ``first_row`` .. h - 1 of an image of ``shape``."""
         h, w = shape
         u = np.arange(w, dtype=np.float32) * np.float32(self.a) + np.float32(self.k)
-        v = np.arange(h, dtype=np.float32) * np.float32(self.b)
+        v = np.arange(first_row, h, dtype=np.float32) * np.float32(self.b)
         return v[:, None] + u[None, :]
 
     def normal_over_height(self, intr: Intrinsics) -> np.ndarray:
@@ -166,7 +167,7 @@ def ground_fills(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
     if y0 >= h:
         return fill, z_ground
     d = depth_m[y0:]
-    q_ground = plane.inverse_depth((h, w))[y0:]
+    q_ground = plane.inverse_depth((h, w), y0)
     ground_ok = cv2.compare(q_ground, 1.0 / HORIZON_M, cv2.CMP_GT)
     measured = cv2.inRange(d, 1e-30, float(np.finfo(np.float32).max))
     with np.errstate(divide="ignore", invalid="ignore"):
