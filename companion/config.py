@@ -141,9 +141,8 @@ class EnhancerConfig:
                                 "camera's own depth observes; a sector it does not observe stays unknown; "
                                 "off, consensus smooths only nearer (docs/models.md, 'The sector guard')")
     ground: bool = setting(True, "consensus fills the holes left on the ground with the ground plane the frame's "
-                                 "measurements show, level where the vehicle's ATTITUDE says, and brings what "
-                                 "reads beyond that ground back to it; no attitude, no ground step "
-                                 "(docs/models.md, 'The ground under the holes', 'The ground's bound')")
+                                 "measurements show, turned the way the vehicle's ATTITUDE says is down; no "
+                                 "attitude, no ground fills (docs/models.md, 'The ground under the holes')")
 
 
 @dataclass(frozen=True)
