@@ -140,9 +140,10 @@ class EnhancerConfig:
     guard: bool = setting(True, "the enhanced depth's obstacle distances may only bring nearer a sector the "
                                 "camera's own depth observes; a sector it does not observe stays unknown; "
                                 "off, consensus smooths only nearer (docs/models.md, 'The sector guard')")
-    ground: bool = setting(True, "consensus fills the holes left on the ground with the ground plane the frame's "
-                                 "measurements show, turned the way the vehicle's ATTITUDE says is down; no "
-                                 "attitude, no ground fills (docs/models.md, 'The ground under the holes')")
+    ground: bool = setting(True, "consensus fits the ground plane the frame's measurements show, level where the "
+                                 "vehicle's ATTITUDE says, and where ground is measured all around a pixel fills "
+                                 "a hole there with it or brings a depth read beyond it back to it; no attitude, "
+                                 "no ground step (docs/models.md, 'The ground under the holes', 'The ground's bound')")
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ def pitched_down(deg):
 def ground_depth(height_m=1.5, pitch_deg=0.0, intr=INTR, max_m=20.0):
     """The true depth of a level ground under a camera pitched down by pitch_deg; NaN above the horizon
     and beyond max_m (beyond the matcher's range; ground measured farther than HORIZON_M would
-    count as standing, see ground_fills)."""
+    count as standing, see ground_step)."""
     v, u = np.mgrid[0:intr.height, 0:intr.width].astype(np.float64)
     th = math.radians(pitch_deg)
     q = ((v - intr.cy) / intr.fy * math.cos(th) + math.sin(th)) / height_m     # 1/Z along the optical axis
@@ -89,6 +89,22 @@ def test_no_plane_where_nothing_looks_like_ground(what):
         depth = np.full((H, W), np.nan, np.float32)
         depth[-1, :300] = ground_depth(1.5)[-1, :300]    # 300 measured, 150 of them kept
     assert G.fit_ground(measured_like_low_light(depth, rng, keep=0.5), INTR, LEVEL) is None
+
+
+def test_a_surface_with_the_ground_measured_beneath_it_is_not_the_ground():
+    """A table top holding the most measurements within the tolerance, over a floor measured noisily
+    all around it: the floor lies beyond it, so it is refused (MAX_BEYOND)."""
+    rng = np.random.default_rng(5)
+    floor = measured_like_low_light(ground_depth(1.5), rng, keep=0.6, noise=0.15)
+    table = measured_like_low_light(ground_depth(0.6), rng, keep=0.6, noise=0.005)
+    depth = floor.copy()
+    depth[:, 256:] = table[:, 256:]                  # a fifth of the image; the floor the rest
+    plane = G.fit_ground(depth, INTR, LEVEL)
+    assert plane is None or plane.height_m(INTR) == pytest.approx(1.5, rel=0.05)
+    # without the floor beneath it, the same table top would be taken for the ground
+    alone = np.full_like(depth, np.nan)
+    alone[:, 256:] = table[:, 256:]
+    assert G.fit_ground(alone, INTR, LEVEL).height_m(INTR) == pytest.approx(0.6, rel=0.02)
 
 
 def run(depth, down=LEVEL, **cfg) -> DepthFrame:
@@ -160,3 +176,42 @@ def test_down_comes_from_the_attitude_and_the_mount():
     # rolled right wing down: the camera's right (+x) now points partly down
     d = down_in_camera(math.radians(20), 0.0, Mount())
     assert d[0] == pytest.approx(math.sin(math.radians(20))) and d[1] == pytest.approx(math.cos(math.radians(20)))
+
+
+def test_what_lies_beyond_the_ground_comes_back_to_it():
+    """Far mismatches below the horizon (a patch reading three times the ground's depth) take the
+    ground's depth, with the ground's confidence; what is on the ground or stands on it, what lies above
+    the horizon, and what is beyond the ground by less than BEYOND_REL / BEYOND_PX keep their values."""
+    truth = ground_depth(1.5)
+    depth = truth.copy()
+    depth[200:206, 100:110] = 3.0 * truth[200:206, 100:110]      # a far mismatch on the ground
+    depth[200:206, 200:210] = 1.03 * truth[200:206, 200:210]     # within the tolerance
+    depth[150:230, 250:260] = 2.0                                # a post standing on the ground
+    depth[40:60, 40:60] = 12.0                                   # above the horizon: a wall, say
+    out, off = run(depth), run(depth, ground=False)
+    np.testing.assert_allclose(out.depth_m[202:204, 102:108], truth[202:204, 102:108], rtol=0.01)
+    assert np.allclose(out.confidence[202:204, 102:108], G.CONFIDENCE)
+    assert (off.depth_m[202:204, 102:108] > 2.5 * truth[202:204, 102:108]).all()   # consensus alone keeps it
+    for keep in (np.s_[202:204, 202:208], np.s_[160:220, 252:258], np.s_[45:55, 45:55]):
+        np.testing.assert_array_equal(out.depth_m[keep], off.depth_m[keep])
+    no_down = run(depth, down=None)
+    np.testing.assert_array_equal(no_down.depth_m[202:204, 102:108], off.depth_m[202:204, 102:108])
+
+
+def test_the_bound_holds_only_where_the_ground_is_measured_around_it():
+    """A plane can be wrong where the floor is barely measured (at 3 lux, a room's floor: planes 0.3-0.55
+    m too high, docs/models.md). So a depth beyond the ground moves to it only with ground measurements
+    on all four sides within WINDOW_PX // 2: here the ground is measured in the left half only, and the
+    same far reading moves there and keeps its value in the right half."""
+    truth = ground_depth(1.5)
+    depth = truth.copy()
+    depth[:, W // 2:] = np.nan                                     # the right half's ground unmeasured
+    left, right = np.s_[200:204, 60:66], np.s_[200:204, 250:256]
+    for where in (left, right):
+        depth[where] = 3.0 * truth[where]
+    plane = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # the true ground
+    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), plane, INTR)
+    assert (over[left] > 0).all()
+    np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
+    assert not over[right].any()
+    assert not over[:, W // 2:].any()

@@ -30,7 +30,7 @@ import numpy as np
 
 from companion.config import EnhancerConfig
 from companion.errors import ConfigError
-from companion.enhance.ground import CONFIDENCE as GROUND_CONFIDENCE, fit_ground, ground_fills
+from companion.enhance.ground import CONFIDENCE as GROUND_CONFIDENCE, fit_ground, ground_step
 from companion.frame import DepthFrame
 
 
@@ -361,8 +361,9 @@ class Consensus:
     3. Where the frame knows which way is down (``frame.down``, from the vehicle's attitude;
        ``enhancer.ground``), a hole still left takes the depth of the ground plane fitted to the
        frame's measurements, where ground is measured on all four sides of it within 20 px and
-       nothing standing on the ground is near (companion/enhance/ground.py). At 3 lux the matcher
-       leaves most of a lawn or a floor unmeasured; a plane is what it is.
+       nothing standing on the ground is near; and a depth beyond that ground by more than 5 % and
+       0.5 px of disparity takes the ground's (companion/enhance/ground.py). At 3 lux the matcher
+       leaves most of a lawn or a floor unmeasured, and what it reads beyond the ground is a mismatch.
     Parameters were chosen on the training scenes (docs/models.md), step 3's on validation draws.
     """
 
@@ -489,20 +490,21 @@ class Consensus:
     @staticmethod
     def _ground_fill(out: DepthFrame, holes: np.ndarray) -> DepthFrame:
         """3. Where the frame knows which way is down (``frame.down``: the pipeline's attitude), the
-        holes still left on the ground take the depth of the frame's ground plane
-        (companion/enhance/ground.py)."""
+        holes still left on the ground take the depth of the frame's ground plane, and what lies
+        beyond the ground comes back to it (companion/enhance/ground.py)."""
         # Fitted to the measurements only: a fill of step 2 is its nearest neighbour's value, which on
         # the ground is the row below's, nearer.
         plane = fit_ground(out.depth_m, out.intrinsics, out.down, cv2.compare(out.confidence, 1.0, cv2.CMP_GE))
         if plane is None:
             return out
         cv2.bitwise_and(holes, cv2.compare(out.depth_m, out.depth_m, cv2.CMP_NE), dst=holes)
-        fill, z_ground = ground_fills(out.depth_m, holes, plane, out.intrinsics)
-        if not cv2.countNonZero(fill):
+        fill, over, z_ground = ground_step(out.depth_m, holes, plane, out.intrinsics)
+        if not (cv2.countNonZero(fill) or cv2.countNonZero(over)):
             return out
         depth, conf = out.depth_m.copy(), out.confidence.copy()
         cv2.copyTo(z_ground, fill, depth)
-        conf[fill > 0] = GROUND_CONFIDENCE
+        cv2.copyTo(z_ground, over, depth)
+        conf[(fill > 0) | (over > 0)] = GROUND_CONFIDENCE     # the plane's value, not the camera's
         return out.with_depth(depth, conf)
 
     def _spatial(self, frame: DepthFrame) -> DepthFrame:

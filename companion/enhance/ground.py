@@ -1,26 +1,29 @@
-"""Ground-plane fills for ``consensus``: the holes a low-light matcher leaves in grass, a path or a
-floor, filled from the ground plane the frame's own measurements show.
+"""The ground for ``consensus`` (step 3): the holes a low-light matcher leaves in grass, a path or a
+floor, filled from the ground plane the frame's own measurements show, and the far mismatches it
+reads through that ground brought back to it.
 
 In inverse depth a plane is affine in the pixel: ``q = a u + b v + k`` (q = 1/Z). The ground, with
 unit down-normal ``n`` in the camera frame and the camera ``h`` metres above it, is
 ``q = n . ((u - cx) / fx, (v - cy) / fy, 1) / h``. Which way is down comes from the vehicle's
-attitude and the camera's mount (``DepthFrame.down``, set by the pipeline); without it there are no
-ground fills. A RANSAC fit over the measurements whose rays point below the horizon is kept only
-when it is tilted no more than ``MAX_TILT_DEG`` from that down (slopes, attitude error) and puts the
-camera 0.3-15 m above it. Every pixel then has the depth the ground would have there, and a hole
-takes it only where:
+attitude and the camera's mount (``DepthFrame.down``, set by the pipeline); without it there is no
+ground step. The fit (``fit_ground``) takes the height of the level plane that most measurements
+below the horizon lie on, then lets it tilt to them by up to ``MAX_TILT_DEG`` (slopes, attitude and
+mount errors), and refuses it when many more measurements lie beyond it than on it. Every pixel then
+has the depth the ground would have there, and where ground measurements (within ``INLIER_REL``
+and ``INLIER_PX`` of the plane) lie on all four sides of a pixel within ``WINDOW_PX`` // 2 px (the
+plane interpolates between ground seen around it, never extrapolates) and the ground there is nearer
+than ``HORIZON_M`` (``ground_step``):
 
-- the plane reaches it nearer than ``MAX_FILL_M``;
-- no measurement within ``WINDOW_PX`` // 2 px is nearer than the ground by more than
-  ``OBSTACLE_REL`` or lies where the ground is beyond ``HORIZON_M`` (a wall, a post, a parked car:
-  what stands on the ground hides it), and none is too close (-inf);
-- ground measurements (within ``INLIER_REL`` and ``INLIER_PX`` of the plane) lie on all four sides
-  of it within ``WINDOW_PX`` // 2 px: interpolation between ground seen around it, never
-  extrapolation.
+- a hole takes it where the plane is nearer than ``MAX_FILL_M``, no measurement within ``WINDOW_PX``
+  // 2 px is nearer than the ground by more than ``OBSTACLE_REL`` or lies where the ground is beyond
+  ``HORIZON_M`` (a wall, a post, a parked car: what stands on the ground hides it), and none is too
+  close (-inf);
+- a depth beyond it by more than ``BEYOND_REL`` and ``BEYOND_PX`` takes it: nothing is seen through
+  the ground, and whatever the ray really meets lies at or before it.
 
-Chosen on validation draws of the park and room/corridor (docs/models.md, "The ground under the
-holes"). Pure: the fit's samples come from a generator seeded the same every call, so one input
-always gives one output (replay is exact).
+Chosen on validation draws (docs/models.md, "The ground under the holes" and "The ground's bound").
+Pure: the fit's samples come from a generator seeded the same every call, so one input always gives
+one output (replay is exact).
 """
 
 from __future__ import annotations
@@ -34,12 +37,15 @@ import numpy as np
 from companion.frame import Intrinsics
 
 FIT_SAMPLES = 3000          # measurements the fit reads (drawn at random among those below the horizon)
-HYPOTHESES = 300            # RANSAC triples
+HYPOTHESES = 200            # heights drawn from them
 SCORE_SAMPLES = 600         # ... each scored on this many of the samples
 INLIER_REL = 0.03           # a measurement within this of the plane (inverse depth) is ground ...
 INLIER_PX = 1.0             # ... and within this much disparity of it: near, where disparities are
                             # large, a few per cent is many pixels, more than a plane is believed
-MIN_INLIER_SHARE = 0.15     # ... and the plane must hold this share of the samples (and >= 100)
+MIN_INLIER_SHARE = 0.08     # ... and the plane must hold this share of the samples (and >= 100)
+MAX_BEYOND = 2.5            # more measurements beyond the plane than this x those on it: not the ground
+BEYOND_REL = 0.05           # beyond the ground: farther than it by more than this (as OBSTACLE_REL) ...
+BEYOND_PX = 0.5             # ... and this much disparity (the matcher's sub-pixel noise, as consensus's fills)
 MIN_SAMPLES = 200           # fewer measurements below the horizon: no fit
 BELOW_HORIZON = 0.05        # a ray counts as below the horizon when down . ray exceeds this (~3 deg)
 HEIGHT_M = (0.3, 15.0)      # the camera's height above the ground the plane implies
@@ -96,17 +102,28 @@ def _plausible(p: np.ndarray, intr: Intrinsics, down: np.ndarray) -> np.ndarray:
 
 
 def fit_ground(depth_m: np.ndarray, intr: Intrinsics, down, measured: np.ndarray | None = None) -> GroundPlane | None:
-    """The dominant plane among the measurements (finite, > 0, and where ``measured``, uint8 0/255,
-    if given) whose rays point below the horizon, that is the ground for ``down`` (the unit gravity
-    direction in the camera frame); None when there is none, or ``down`` is None."""
+    """The ground among the measurements (finite, > 0, and where ``measured``, uint8 0/255, if given)
+    whose rays point below the horizon, for ``down`` (the unit gravity direction in the camera frame);
+    None when there is none, or ``down`` is None.
+
+    1. Its height: on level ground a measurement of inverse depth q on a ray with ``down . ray = c``
+       puts the camera c / q above it. Of HYPOTHESES heights, drawn from the measurements, the one
+       whose level plane holds the most of them (within INLIER_REL and INLIER_PX) is refined by least
+       squares over those; it must hold MIN_INLIER_SHARE of them (and >= 100).
+    2. Its tilt (a slope, an attitude or mount error): the least-squares plane through the measurements
+       on that level plane, kept within MAX_TILT_DEG of down and 0.3-15 m below the camera.
+    3. Nothing beneath it: more than MAX_BEYOND times as many measurements beyond it as on it make it a
+       surface above the ground (a table, a band of a wall), not the ground.
+
+    A free plane through three measurements (the first version) follows the matcher's errors: at 3 lux
+    the ground's own measurements read a few per cent near, by an amount that grows with distance, and
+    such a plane tilts and extrapolates wrongly (docs/models.md, "The ground's bound")."""
     if down is None or intr.fx <= 0 or intr.fy <= 0:
         return None
     down = np.asarray(down, np.float64)
     h, w = depth_m.shape
     fb = intr.fx * intr.baseline_m                   # disparity px = fb x inverse depth
-    below = (np.arange(w, dtype=np.float32)[None, :] * np.float32(down[0] / intr.fx)
-             + np.arange(h, dtype=np.float32)[:, None] * np.float32(down[1] / intr.fy)
-             + np.float32(down[2] - down[0] * intr.cx / intr.fx - down[1] * intr.cy / intr.fy))
+    below = _down_dot_ray(down, intr, (h, w))
     valid = cv2.inRange(depth_m, 1e-30, float(np.finfo(np.float32).max))
     cv2.bitwise_and(valid, cv2.compare(below, BELOW_HORIZON, cv2.CMP_GT), dst=valid)
     if measured is not None:
@@ -116,56 +133,69 @@ def fit_ground(depth_m: np.ndarray, intr: Intrinsics, down, measured: np.ndarray
         return None
     pts = pts.reshape(-1, 2)
     rng = np.random.default_rng(0)
-    # In random order, drawn with replacement when there are more than FIT_SAMPLES: the hypotheses
-    # are ranked on the first SCORE_SAMPLES.
+    # In random order, drawn with replacement when there are more than FIT_SAMPLES.
     pts = pts[rng.integers(0, len(pts), FIT_SAMPLES) if len(pts) > FIT_SAMPLES else rng.permutation(len(pts))]
-    uu, vv = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
     qq = 1.0 / depth_m[pts[:, 1], pts[:, 0]].astype(np.float64)
-    design = np.stack([uu, vv, np.ones_like(uu)], axis=1)
-    tri = rng.integers(0, len(qq), (HYPOTHESES, 3))
-    m, y = design[tri], qq[tri]
-    solvable = np.abs(np.linalg.det(m)) > 1e-6
-    if not solvable.any():
-        return None
-    p = np.linalg.solve(m[solvable], y[solvable][..., None])[..., 0]
-    p = p[_plausible(p, intr, down)]
-    if not len(p):
-        return None
+    c = below[pts[:, 1], pts[:, 0]].astype(np.float64)
+    design = np.stack([pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64), np.ones_like(qq)], axis=1)
     q_px = INLIER_PX / fb if fb > 0 else np.inf
-    pred = design[:SCORE_SAMPLES] @ p.T
-    inl = np.abs(pred - qq[:SCORE_SAMPLES, None]) <= np.minimum(INLIER_REL * np.abs(pred), q_px)
-    best_p = p[int(np.argmax(inl.sum(axis=0)))]
-    # The best of the hypotheses on the first SCORE_SAMPLES, counted on all the samples.
-    pred = design @ best_p
-    best = np.abs(pred - qq) <= np.minimum(INLIER_REL * np.abs(pred), q_px)
-    n = int(best.sum())
-    if n < max(100, MIN_INLIER_SHARE * len(qq)):
+
+    def on(pred: np.ndarray, q: np.ndarray) -> np.ndarray:       # measurements q on the plane pred
+        return np.abs(pred - q) <= np.minimum(INLIER_REL * np.abs(pred), q_px)
+
+    inv_h = (qq / c)[rng.integers(0, len(qq), HYPOTHESES)]
+    inv_h = inv_h[(inv_h > 1.0 / HEIGHT_M[1]) & (inv_h < 1.0 / HEIGHT_M[0])]
+    if not len(inv_h):
         return None
-    sol, *_ = np.linalg.lstsq(design[best], qq[best], rcond=None)
-    if not _plausible(sol, intr, down):
+    s = slice(0, SCORE_SAMPLES)                                    # hypotheses ranked on these
+    votes = on(c[s, None] * inv_h[None, :], qq[s, None]).sum(axis=0)
+    best = on(c * inv_h[int(np.argmax(votes))], qq)
+    if best.sum() < max(100, MIN_INLIER_SHARE * len(qq)):
         return None
-    return GroundPlane(float(sol[0]), float(sol[1]), float(sol[2]), n)
+    ih = float(np.dot(c[best], qq[best]) / np.dot(c[best], c[best]))      # least squares of q = c / h
+    best = on(c * ih, qq)
+    p, *_ = np.linalg.lstsq(design[best], qq[best], rcond=None)
+    if not _plausible(p, intr, down):
+        return None
+    pred = design @ p
+    n_on = int(on(pred, qq).sum())
+    # Beyond it by the tighter of the two tolerances, as on it is counted (the bound below moves a
+    # measurement only beyond the looser).
+    n_beyond = int((qq < pred - np.minimum(BEYOND_REL * np.abs(pred), BEYOND_PX / fb if fb > 0 else np.inf)).sum())
+    if n_on == 0 or n_beyond > MAX_BEYOND * n_on:
+        return None
+    return GroundPlane(float(p[0]), float(p[1]), float(p[2]), n_on)
 
 
-def ground_fills(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
-                 intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Where the ground may fill: returns (mask uint8 0/255, the ground's depth in metres, float32;
-    both only meaningful inside the mask).
+def _down_dot_ray(down: np.ndarray, intr: Intrinsics, shape: tuple[int, int]) -> np.ndarray:
+    """``down . ((u - cx) / fx, (v - cy) / fy, 1)`` per pixel, float32: > 0 below the horizon."""
+    h, w = shape
+    return (np.arange(w, dtype=np.float32)[None, :] * np.float32(down[0] / intr.fx)
+            + np.arange(h, dtype=np.float32)[:, None] * np.float32(down[1] / intr.fy)
+            + np.float32(down[2] - down[0] * intr.cx / intr.fx - down[1] * intr.cy / intr.fy))
 
-    ``depth_m`` is the enhanced depth so far (its measurements decide obstacles and support);
-    ``holes`` (uint8 0/255) the pixels that may be filled."""
+
+def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
+                intr: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the ground fills a hole, and where it bounds a depth read beyond it: returns (fill mask,
+    bound mask, both uint8 0/255; the ground's depth in metres, float32, meaningful inside either).
+
+    ``depth_m`` is the enhanced depth so far (its measurements decide obstacles, support, and what
+    lies beyond the ground); ``holes`` (uint8 0/255) the pixels that may be filled. Both need ground
+    measurements on all four sides within WINDOW_PX // 2 px: the plane is believed only between ground
+    seen around the pixel. A plane can be wrong where the floor is barely measured (at 3 lux, room
+    planes 0.3-0.55 m too high), and a bound from it would pull correct near measurements onto it
+    (docs/models.md, "The ground's bound")."""
     h, w = depth_m.shape
     fill = np.zeros((h, w), np.uint8)
+    over = np.zeros((h, w), np.uint8)
     z_ground = np.zeros((h, w), np.float32)
-    # Only the rows where the ground is nearer than MAX_FILL_M can be filled; the tests read
+    # Only the rows where the ground is nearer than MAX_FILL_M and HORIZON_M take part; the tests read
     # WINDOW_PX // 2 rows above them too. Above that, nothing is computed.
     r = WINDOW_PX // 2
-    y0 = 0
-    if plane.b > 1e-9:          # the ground lower in the image, as for any camera not looking straight down
-        first = min((1.0 / min(MAX_FILL_M, HORIZON_M) - plane.k - plane.a * u) / plane.b for u in (0.0, w - 1.0))
-        y0 = min(max(int(np.floor(first)) - r, 0), h)
+    y0 = min(max(_first_row(plane, (h, w), min(MAX_FILL_M, HORIZON_M)) - r, 0), h)
     if y0 >= h:
-        return fill, z_ground
+        return fill, over, z_ground
     d = depth_m[y0:]
     q_ground = plane.inverse_depth((h, w), y0)
     ground_ok = cv2.compare(q_ground, 1.0 / HORIZON_M, cv2.CMP_GT)
@@ -180,17 +210,40 @@ def ground_fills(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
     on_ground = cv2.compare(cv2.absdiff(q, q_ground), tol, cv2.CMP_LE)
     cv2.bitwise_and(on_ground, ground_ok, dst=on_ground)
     cv2.bitwise_and(on_ground, measured, dst=on_ground)
-    standing = cv2.bitwise_not(cv2.bitwise_and(ground_ok, cv2.compare(ratio, 1.0 + OBSTACLE_REL, cv2.CMP_LE)))
-    cv2.bitwise_and(standing, measured, dst=standing)
-    cv2.bitwise_or(standing, cv2.compare(d, -np.inf, cv2.CMP_EQ), dst=standing)         # too close
-    roi = fill[y0:]
-    cv2.bitwise_and(holes[y0:], cv2.compare(q_ground, 1.0 / MAX_FILL_M, cv2.CMP_GT), dst=roi)
-    cv2.bitwise_and(roi, cv2.bitwise_not(cv2.dilate(standing, np.ones((WINDOW_PX, WINDOW_PX), np.uint8))), dst=roi)
+    surrounded = ground_ok.copy()
     for ksize, anchor in (((r + 1, WINDOW_PX), (r, r)), ((r + 1, WINDOW_PX), (0, r)),     # left, right
                           ((WINDOW_PX, r + 1), (r, r)), ((WINDOW_PX, r + 1), (r, 0))):    # above, below
         side = cv2.boxFilter(on_ground, cv2.CV_32F, ksize, anchor=anchor, normalize=False,
                              borderType=cv2.BORDER_CONSTANT)
-        cv2.bitwise_and(roi, cv2.compare(side, 0.5, cv2.CMP_GT), dst=roi)
+        cv2.bitwise_and(surrounded, cv2.compare(side, 0.5, cv2.CMP_GT), dst=surrounded)
+    # A hole, where nothing standing on the ground (nearer than it by OBSTACLE_REL, or measured where
+    # the ground is beyond HORIZON_M) or too close (-inf) is within the window.
+    standing = cv2.bitwise_not(cv2.bitwise_and(ground_ok, cv2.compare(ratio, 1.0 + OBSTACLE_REL, cv2.CMP_LE)))
+    cv2.bitwise_and(standing, measured, dst=standing)
+    cv2.bitwise_or(standing, cv2.compare(d, -np.inf, cv2.CMP_EQ), dst=standing)
+    roi = fill[y0:]
+    cv2.bitwise_and(holes[y0:], surrounded, dst=roi)
+    cv2.bitwise_and(roi, cv2.compare(q_ground, 1.0 / MAX_FILL_M, cv2.CMP_GT), dst=roi)
+    cv2.bitwise_and(roi, cv2.bitwise_not(cv2.dilate(standing, np.ones((WINDOW_PX, WINDOW_PX), np.uint8))), dst=roi)
+    # A depth beyond the ground by more than BEYOND_REL and BEYOND_PX: nothing is seen through the
+    # ground, so it is a mismatch (at 3 lux, a block matcher's far gross errors), and the ground's own
+    # depth is nearer to whatever truth lies in front of it.
+    beyond = q_ground * np.float32(BEYOND_REL)
+    if fb > 0:
+        beyond = cv2.max(beyond, BEYOND_PX / fb)
+    roi = over[y0:]
+    cv2.bitwise_and(measured, cv2.compare(q, q_ground - beyond, cv2.CMP_LT), dst=roi)
+    cv2.bitwise_and(roi, surrounded, dst=roi)
     with np.errstate(divide="ignore"):
         np.divide(np.float32(1.0), q_ground, out=z_ground[y0:])
-    return fill, z_ground
+    return fill, over, z_ground
+
+
+def _first_row(plane: GroundPlane, shape: tuple[int, int], max_m: float) -> int:
+    """The first row on which the ground comes nearer than ``max_m`` anywhere (0 when the plane does
+    not descend the image, as for a camera looking straight down or a plane seen upside down)."""
+    h, w = shape
+    if plane.b <= 1e-9:
+        return 0
+    first = min((1.0 / max_m - plane.k - plane.a * u) / plane.b for u in (0.0, w - 1.0))
+    return min(max(int(np.floor(first)), 0), h)
