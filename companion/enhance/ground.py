@@ -159,7 +159,7 @@ def fit_ground(depth_m: np.ndarray, intr: Intrinsics, down, measured: np.ndarray
         return None
     pred = design @ p
     n_on = int(on(pred, qq).sum())
-    # Beyond it by the tighter of the two tolerances, as on it is counted (the bound below moves a
+    # Beyond it by the tighter of the two tolerances, as on it is counted (ground_step's bound moves a
     # measurement only beyond the looser).
     n_beyond = int((qq < pred - np.minimum(BEYOND_REL * np.abs(pred), BEYOND_PX / fb if fb > 0 else np.inf)).sum())
     if n_on == 0 or n_beyond > MAX_BEYOND * n_on:
