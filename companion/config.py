@@ -66,7 +66,8 @@ class CameraConfig:
     stereo_matcher: str = setting("sgbm", "uvc: OpenCV matcher (sgbm = semi-global, bm = block matching, "
                                           "faster and sparser)", choices=("sgbm", "bm"))
     num_disparities: int = setting(64, "uvc: disparity search range in pixels at the output size "
-                                       "(multiple of 16; nearest depth = fx * baseline / this)", lo=16, hi=256)
+                                       "(multiple of 16; nearest depth = fx * baseline / (this - 1), and the "
+                                       "source warns at open when that is beyond min_depth_m)", lo=16, hi=256)
     block_size: int = setting(5, "uvc: matching window in pixels (odd)", lo=3, hi=21)
     match_scale: int = setting(1, "uvc: match at 1/N of the output size and upsample (2 is about 4x faster, "
                                   "coarser)", choices=(1, 2))

@@ -241,3 +241,27 @@ def test_split_side_by_side_modes():
     assert left.shape == right.shape == (376, 672)
     with pytest.raises(SourceError, match="1280x720 is not a ZED side-by-side mode"):
         split_side_by_side(np.zeros((720, 1280, 3), np.uint8), "cam")
+
+
+@pytest.mark.parametrize("num_disparities, warns", [(64, True), (112, False)])
+def test_a_search_range_short_of_min_depth_is_reported_at_open(caplog, num_disparities, warns):
+    """At 640x360 the ZED 2's fx x baseline is about 31.5 px m: 64 disparities reach only 0.50 m, so
+    anything between camera.min_depth_m (0.3 m) and 0.50 m has no true match. The source says so once,
+    at open, with the keys to change; 112 disparities reach 0.28 m and it says nothing."""
+    frame = np.hstack([cv2.imread(str(PAIRS / SCENES[0] / n)) for n in ("left.png", "right.png")])
+    frame = cv2.resize(frame, (1344, 376), interpolation=cv2.INTER_AREA)
+    clock = FakeClock()
+    src = UvcSource(CameraConfig(source="uvc", calibration_file=str(CONF), num_disparities=num_disparities),
+                    clock, sleep=clock.sleep, capture=DyingCamera(frame, 3), live=True)
+    with caplog.at_level("WARNING", logger="companion.sources"):
+        src.open()
+        src.read(0.5)
+    intr = src.rectifier.intrinsics
+    assert src.nearest_depth_m() == pytest.approx(intr.fx * intr.baseline_m / (num_disparities - 1))
+    messages = [r.getMessage() for r in caplog.records if r.name == "companion.sources"]
+    if warns:
+        assert len(messages) == 1
+        assert "camera.num_disparities = 64" in messages[0] and "reaches only 0.50 m" in messages[0]
+        assert "camera.min_depth_m = 0.3" in messages[0] and "camera.num_disparities to 112" in messages[0]
+    else:
+        assert src.nearest_depth_m() < 0.3 and not messages

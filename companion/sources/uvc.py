@@ -21,6 +21,7 @@ binned mode, up to 100 fps), ``hd720`` from HD720.
 from __future__ import annotations
 
 import configparser
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -41,6 +42,8 @@ ZED_MODES = {(2208, 1242): "2K", (1920, 1080): "FHD", (1280, 720): "HD", (672, 3
 CAPTURE_MODE = {"640x360": (672, 376), "vga": (672, 376), "hd720": (1280, 720)}
 CAM_KEYS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 READ_FAILURES = 30           # failed grabs in a row on a live device before it counts as unplugged
+
+log = logging.getLogger("companion.sources")
 
 
 @dataclass(frozen=True)
@@ -261,7 +264,32 @@ class UvcSource:
         if self.rectifier is None or self.rectifier.raw_size != raw_size:
             calib = read_zed_calibration(self.cfg.calibration_file, ZED_MODES[raw_size])
             self.rectifier = Rectifier(calib, raw_size, self.out_size)
+            nearest_m = self.nearest_depth_m()
+            if nearest_m > self.cfg.min_depth_m * 1.01:     # 1 %: not for rounding alone
+                log.warning(self._blind_zone_message(nearest_m))
         return self.rectifier
+
+    def nearest_depth_m(self) -> float:
+        """The nearest depth the matcher can find: fx x baseline / the largest disparity it searches,
+        at the size it matches (after match_scale). Nearer than that a surface has no true match: it
+        reads as a hole, or as a mismatch at about this depth."""
+        intr = self.rectifier.intrinsics
+        k = self.cfg.match_scale
+        fx_matched = intr.fx * (self.out_size[0] // k) / self.out_size[0]
+        return fx_matched * intr.baseline_m / (self.matcher.p.num_disparities - 1)
+
+    def _blind_zone_message(self, nearest_m: float) -> str:
+        intr = self.rectifier.intrinsics
+        k = self.cfg.match_scale
+        # the search range that reaches min_depth_m at the matched size, rounded up to a multiple of 16
+        need = k * 16 * math.ceil((intr.fx / k * intr.baseline_m / self.cfg.min_depth_m + 1) / 16)
+        fix = (f"Set camera.num_disparities to {need} (slower matching) or camera.min_depth_m to "
+               if need <= 256 else "Set camera.min_depth_m to ")
+        return (f"uvc: camera.num_disparities = {self.cfg.num_disparities} at {intr.width}x{intr.height} "
+                f"(fx {intr.fx:.0f} px, baseline {intr.baseline_m:.3f} m{', match_scale 2' if k > 1 else ''}) "
+                f"reaches only {nearest_m:.2f} m, but camera.min_depth_m = {self.cfg.min_depth_m:g}: a surface "
+                f"nearer than {nearest_m:.2f} m reads as a hole or as a mismatch near {nearest_m:.2f} m, never "
+                f"as too close. {fix}{math.ceil(nearest_m * 100) / 100:.2f}")
 
     def close(self) -> None:
         if self._cap is not None and not self._given_cap:
