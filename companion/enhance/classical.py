@@ -363,8 +363,8 @@ class Consensus:
        frame's measurements, where ground is measured on all four sides of it within 20 px and
        nothing standing on the ground is near; and, where ground is measured around it in the same
        way, a depth beyond that ground by more than 5 % and 0.5 px of disparity takes the ground's
-       (companion/enhance/ground.py). At 3 lux the matcher
-       leaves most of a lawn or a floor unmeasured, and what it reads beyond the ground is a mismatch.
+       (companion/enhance/ground.py). At 3 lux the matcher leaves most of a lawn or a floor
+       unmeasured, and what it reads beyond the ground is a mismatch.
     Parameters were chosen on the training scenes (docs/models.md), step 3's on validation draws.
     """
 

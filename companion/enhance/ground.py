@@ -138,7 +138,8 @@ def fit_ground(depth_m: np.ndarray, intr: Intrinsics, down, measured: np.ndarray
     qq = 1.0 / depth_m[pts[:, 1], pts[:, 0]].astype(np.float64)
     c = below[pts[:, 1], pts[:, 0]].astype(np.float64)
     design = np.stack([pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64), np.ones_like(qq)], axis=1)
-    q_px = INLIER_PX / fb if fb > 0 else np.inf
+    q_px = INLIER_PX / fb if fb > 0 else np.inf                  # the pixel tolerances in inverse depth
+    q_beyond_px = BEYOND_PX / fb if fb > 0 else np.inf
 
     def on(pred: np.ndarray, q: np.ndarray) -> np.ndarray:       # measurements q on the plane pred
         return np.abs(pred - q) <= np.minimum(INLIER_REL * np.abs(pred), q_px)
@@ -161,7 +162,7 @@ def fit_ground(depth_m: np.ndarray, intr: Intrinsics, down, measured: np.ndarray
     n_on = int(on(pred, qq).sum())
     # Beyond it by the tighter of the two tolerances, as on it is counted (ground_step's bound moves a
     # measurement only beyond the looser).
-    n_beyond = int((qq < pred - np.minimum(BEYOND_REL * np.abs(pred), BEYOND_PX / fb if fb > 0 else np.inf)).sum())
+    n_beyond = int((qq < pred - np.minimum(BEYOND_REL * np.abs(pred), q_beyond_px)).sum())
     if n_on == 0 or n_beyond > MAX_BEYOND * n_on:
         return None
     return GroundPlane(float(p[0]), float(p[1]), float(p[2]), n_on)
