@@ -215,3 +215,23 @@ def test_the_bound_holds_only_where_the_ground_is_measured_around_it():
     np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
     assert not over[right].any()
     assert not over[:, W // 2:].any()
+
+
+def test_ground_seen_around_a_pixel_is_within_a_pixel_of_disparity():
+    """At range the matcher's sub-pixel error is many per cent of the disparity (at 4 m here, 0.4 px is
+    9 %), so the ground seen around a pixel is a measurement within SUPPORT_PX of the plane's disparity,
+    not within the fit's 3 %: a floor read 0.4 px off, alternately near and far, lets the bound act, and
+    one read 1.5 px off does not."""
+    truth = ground_depth(1.5, max_m=8.0)
+    fb = INTR.fx * INTR.baseline_m
+    cols = np.arange(W)[None, :]
+    off_px = np.where(cols < W // 2, 0.4, 1.5) * np.where(cols % 2 == 0, 1.0, -1.0)
+    depth = (fb / (fb / truth + off_px)).astype(np.float32)
+    left, right = np.s_[170:176, 60:66], np.s_[170:176, 250:256]       # about 4 m away
+    for where in (left, right):
+        depth[where] = 3.0 * truth[where]
+    plane = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # the true ground
+    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), plane, INTR)
+    assert (over[left] > 0).all()
+    np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
+    assert not over[right].any()

@@ -9,10 +9,10 @@ attitude and the camera's mount (``DepthFrame.down``, set by the pipeline); with
 ground step. The fit (``fit_ground``) takes the height of the level plane that most measurements
 below the horizon lie on, then lets it tilt to them by up to ``MAX_TILT_DEG`` (slopes, attitude and
 mount errors), and refuses it when many more measurements lie beyond it than on it. Every pixel then
-has the depth the ground would have there, and where ground measurements (within ``INLIER_REL``
-and ``INLIER_PX`` of the plane) lie on all four sides of a pixel within ``WINDOW_PX`` // 2 px (the
-plane interpolates between ground seen around it, never extrapolates) and the ground there is nearer
-than ``HORIZON_M`` (``ground_step``):
+has the depth the ground would have there, and where ground measurements (within ``SUPPORT_PX``
+of disparity of the plane) lie on all four sides of a pixel within ``WINDOW_PX`` // 2 px (the plane
+interpolates between ground seen around it, never extrapolates) and the ground there is nearer than
+``HORIZON_M`` (``ground_step``):
 
 - a hole takes it where the plane is nearer than ``MAX_FILL_M``, no measurement within ``WINDOW_PX``
   // 2 px is nearer than the ground by more than ``OBSTACLE_REL`` or lies where the ground is beyond
@@ -21,7 +21,8 @@ than ``HORIZON_M`` (``ground_step``):
 - a depth beyond it by more than ``BEYOND_REL`` and ``BEYOND_PX`` takes it: nothing is seen through
   the ground, and whatever the ray really meets lies at or before it.
 
-Chosen on validation draws (docs/models.md, "The ground under the holes" and "The ground's bound").
+Chosen on validation draws (docs/models.md, "The ground under the holes", "The ground's bound" and
+"The ground's support in pixels").
 Pure: the fit's samples come from a generator seeded the same every call, so one input always gives
 one output (replay is exact).
 """
@@ -43,6 +44,9 @@ INLIER_REL = 0.03           # a measurement within this of the plane (inverse de
 INLIER_PX = 1.0             # ... and within this much disparity of it: near, where disparities are
                             # large, a few per cent is many pixels, more than a plane is believed
 MIN_INLIER_SHARE = 0.08     # ... and the plane must hold this share of the samples (and >= 100)
+SUPPORT_PX = 1.0            # a measurement within this much disparity of the plane is ground seen around a
+                            # pixel (ground_step): the matcher's error is in pixels, and at range the fit's
+                            # few per cent is a fraction of one (at 6 m, 3 % is 0.1 px)
 MAX_BEYOND = 2.5            # more measurements beyond the plane than this x those on it: not the ground
 BEYOND_REL = 0.05           # beyond the ground: farther than it by more than this (as OBSTACLE_REL) ...
 BEYOND_PX = 0.5             # ... and this much disparity (the matcher's sub-pixel noise, as consensus's fills)
@@ -205,9 +209,9 @@ def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
         q = np.float32(1.0) / d
         ratio = q / q_ground                                        # > 1: nearer than the ground
     fb = intr.fx * intr.baseline_m
-    tol = q_ground * np.float32(INLIER_REL)
-    if fb > 0:
-        tol = cv2.min(tol, INLIER_PX / fb)
+    # Ground seen around the pixel: within SUPPORT_PX of disparity (without a baseline, the fit's
+    # relative tolerance).
+    tol = SUPPORT_PX / fb if fb > 0 else q_ground * np.float32(INLIER_REL)
     on_ground = cv2.compare(cv2.absdiff(q, q_ground), tol, cv2.CMP_LE)
     cv2.bitwise_and(on_ground, ground_ok, dst=on_ground)
     cv2.bitwise_and(on_ground, measured, dst=on_ground)
