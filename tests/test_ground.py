@@ -117,7 +117,8 @@ def test_holes_on_the_ground_take_the_planes_depth():
     depth = truth.copy()
     holes = np.zeros((H, W), bool)
     # Scattered holes, measured ground all around (consensus fills them from the nearest neighbour:
-    # nearer the horizon that is a row nearer by more than OBSTACLE_REL, "standing"), and a 10x20 px gap.
+    # nearer the horizon that is a row nearer by more than OBSTACLE_REL and OBSTACLE_PX, "standing"),
+    # and a 10x20 px gap.
     holes[190:230:3, 10:310:3] = True
     holes[200:210, 150:170] = True
     depth[holes] = np.nan
@@ -235,3 +236,23 @@ def test_ground_seen_around_a_pixel_is_within_a_pixel_of_disparity():
     assert (over[left] > 0).all()
     np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
     assert not over[right].any()
+
+
+def test_what_stands_on_the_ground_is_nearer_than_it_by_more_than_a_pixel():
+    """A floor read 0.6 px off, alternately near and far (at 4 m, 13 %), is ground: its holes take the
+    plane's depth. Something 1.5 px nearer than the ground beside a hole stands on it and keeps the hole
+    open."""
+    truth = ground_depth(1.5, max_m=8.0)
+    fb = INTR.fx * INTR.baseline_m
+    depth = (fb / (fb / truth + np.where(np.arange(W) % 2 == 0, 0.6, -0.6)[None, :])).astype(np.float32)
+    open_, beside = np.s_[170:176, 60:70], np.s_[170:176, 240:250]      # about 4 m away
+    depth[176:180, 252:262] = fb / (fb / truth[176:180, 252:262] + 1.5)  # a low box beside the second
+    holes = np.zeros((H, W), np.uint8)
+    for gap in (open_, beside):
+        depth[gap] = np.nan
+        holes[gap] = 255
+    plane = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # the true ground
+    fill, _, z = G.ground_step(depth, holes, plane, INTR)
+    assert (fill[open_] > 0).all()
+    np.testing.assert_allclose(z[open_], truth[open_], rtol=1e-4)
+    assert not fill[beside].any()

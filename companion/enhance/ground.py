@@ -15,14 +15,14 @@ interpolates between ground seen around it, never extrapolates) and the ground t
 ``HORIZON_M`` (``ground_step``):
 
 - a hole takes it where the plane is nearer than ``MAX_FILL_M``, no measurement within ``WINDOW_PX``
-  // 2 px is nearer than the ground by more than ``OBSTACLE_REL`` or lies where the ground is beyond
-  ``HORIZON_M`` (a wall, a post, a parked car: what stands on the ground hides it), and none is too
-  close (-inf);
+  // 2 px is nearer than the ground by more than ``OBSTACLE_REL`` and ``OBSTACLE_PX`` or lies where
+  the ground is beyond ``HORIZON_M`` (a wall, a post, a parked car: what stands on the ground hides
+  it), and none is too close (-inf);
 - a depth beyond it by more than ``BEYOND_REL`` and ``BEYOND_PX`` takes it: nothing is seen through
   the ground, and whatever the ray really meets lies at or before it.
 
 Chosen on validation draws (docs/models.md, "The ground under the holes", "The ground's bound" and
-"The ground's support in pixels").
+"The ground in pixels of disparity").
 Pure: the fit's samples come from a generator seeded the same every call, so one input always gives
 one output (replay is exact).
 """
@@ -57,7 +57,8 @@ MAX_TILT_DEG = 12.0         # the plane's normal within this of down (as fusion'
 HORIZON_M = 20.0            # the ground farther than this is as good as the horizon: what is measured
                             # there stands above it (the matcher's far limit at 3 lux)
 MAX_FILL_M = 20.0           # fills only where the ground is nearer than this
-OBSTACLE_REL = 0.05         # a measurement nearer than the ground there by more than this stands on it
+OBSTACLE_REL = 0.05         # a measurement nearer than the ground there by more than this ...
+OBSTACLE_PX = 1.0           # ... and this much disparity stands on it (within SUPPORT_PX it is ground seen)
 WINDOW_PX = 41
 CONFIDENCE = 0.6            # of a ground fill (a measurement is 1, a consensus fill 0.5-1)
 
@@ -207,7 +208,6 @@ def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
     measured = cv2.inRange(d, 1e-30, float(np.finfo(np.float32).max))
     with np.errstate(divide="ignore", invalid="ignore"):
         q = np.float32(1.0) / d
-        ratio = q / q_ground                                        # > 1: nearer than the ground
     fb = intr.fx * intr.baseline_m
     # Ground seen around the pixel: within SUPPORT_PX of disparity (without a baseline, the fit's
     # relative tolerance).
@@ -221,9 +221,10 @@ def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
         side = cv2.boxFilter(on_ground, cv2.CV_32F, ksize, anchor=anchor, normalize=False,
                              borderType=cv2.BORDER_CONSTANT)
         cv2.bitwise_and(surrounded, cv2.compare(side, 0.5, cv2.CMP_GT), dst=surrounded)
-    # A hole, where nothing standing on the ground (nearer than it by OBSTACLE_REL, or measured where
-    # the ground is beyond HORIZON_M) or too close (-inf) is within the window.
-    standing = cv2.bitwise_not(cv2.bitwise_and(ground_ok, cv2.compare(ratio, 1.0 + OBSTACLE_REL, cv2.CMP_LE)))
+    # A hole, where nothing standing on the ground (nearer than it by OBSTACLE_REL and OBSTACLE_PX, or
+    # measured where the ground is beyond HORIZON_M) or too close (-inf) is within the window.
+    near = cv2.compare(q - q_ground, _tolerance(q_ground, OBSTACLE_REL, OBSTACLE_PX, fb), cv2.CMP_GT)
+    standing = cv2.bitwise_or(near, cv2.bitwise_not(ground_ok))
     cv2.bitwise_and(standing, measured, dst=standing)
     cv2.bitwise_or(standing, cv2.compare(d, -np.inf, cv2.CMP_EQ), dst=standing)
     roi = fill[y0:]
@@ -233,15 +234,20 @@ def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
     # A depth beyond the ground by more than BEYOND_REL and BEYOND_PX: nothing is seen through the
     # ground, so it is a mismatch (at 3 lux, a block matcher's far gross errors), and the ground's own
     # depth is nearer to whatever truth lies in front of it.
-    beyond = q_ground * np.float32(BEYOND_REL)
-    if fb > 0:
-        beyond = cv2.max(beyond, BEYOND_PX / fb)
     roi = over[y0:]
-    cv2.bitwise_and(measured, cv2.compare(q, q_ground - beyond, cv2.CMP_LT), dst=roi)
+    cv2.bitwise_and(measured, cv2.compare(q_ground - q, _tolerance(q_ground, BEYOND_REL, BEYOND_PX, fb),
+                                          cv2.CMP_GT), dst=roi)
     cv2.bitwise_and(roi, surrounded, dst=roi)
     with np.errstate(divide="ignore"):
         np.divide(np.float32(1.0), q_ground, out=z_ground[y0:])
     return fill, over, z_ground
+
+
+def _tolerance(q_ground: np.ndarray, rel: float, px: float, fb: float) -> np.ndarray:
+    """In inverse depth, the larger of ``rel`` of the ground's and ``px`` of disparity (without a
+    baseline, ``rel`` alone)."""
+    tol = q_ground * np.float32(rel)
+    return cv2.max(tol, px / fb) if fb > 0 else tol
 
 
 def _first_row(plane: GroundPlane, shape: tuple[int, int], max_m: float) -> int:
