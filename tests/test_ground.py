@@ -16,6 +16,7 @@ from companion.frame import DepthFrame, Intrinsics, Mount, down_in_camera
 H, W = 240, 320
 INTR = Intrinsics(150.0, 150.0, W / 2 - 0.5, H / 2 - 0.5, W, H, 0.12)
 LEVEL = (0.0, 1.0, 0.0)                          # gravity in a level camera's frame
+TRUE_GROUND = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # 1.5 m below LEVEL
 
 
 def pitched_down(deg):
@@ -32,6 +33,12 @@ def ground_depth(height_m=1.5, pitch_deg=0.0, intr=INTR, max_m=20.0):
     with np.errstate(divide="ignore"):
         z = np.where(q > 1.0 / max_m, 1.0 / q, np.nan)
     return z.astype(np.float32)
+
+
+def off_by_px(depth, px):
+    """``depth`` read ``px`` of disparity nearer (negative: farther), with INTR's baseline."""
+    fb = INTR.fx * INTR.baseline_m
+    return (fb / (fb / depth + px)).astype(np.float32)
 
 
 def measured_like_low_light(depth, rng, keep=0.15, noise=0.01):
@@ -210,8 +217,7 @@ def test_the_bound_holds_only_where_the_ground_is_measured_around_it():
     left, right = np.s_[200:204, 60:66], np.s_[200:204, 250:256]
     for where in (left, right):
         depth[where] = 3.0 * truth[where]
-    plane = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # the true ground
-    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), plane, INTR)
+    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), TRUE_GROUND, INTR)
     assert (over[left] > 0).all()
     np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
     assert not over[right].any()
@@ -224,15 +230,12 @@ def test_ground_seen_around_a_pixel_is_within_a_pixel_of_disparity():
     not within the fit's 3 %: a floor read 0.4 px off, alternately near and far, lets the bound act, and
     one read 1.5 px off does not."""
     truth = ground_depth(1.5, max_m=8.0)
-    fb = INTR.fx * INTR.baseline_m
     cols = np.arange(W)[None, :]
-    off_px = np.where(cols < W // 2, 0.4, 1.5) * np.where(cols % 2 == 0, 1.0, -1.0)
-    depth = (fb / (fb / truth + off_px)).astype(np.float32)
+    depth = off_by_px(truth, np.where(cols < W // 2, 0.4, 1.5) * np.where(cols % 2 == 0, 1.0, -1.0))
     left, right = np.s_[170:176, 60:66], np.s_[170:176, 250:256]       # about 4 m away
     for where in (left, right):
         depth[where] = 3.0 * truth[where]
-    plane = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # the true ground
-    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), plane, INTR)
+    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), TRUE_GROUND, INTR)
     assert (over[left] > 0).all()
     np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
     assert not over[right].any()
@@ -243,16 +246,14 @@ def test_what_stands_on_the_ground_is_nearer_than_it_by_more_than_a_pixel():
     plane's depth. Something 1.5 px nearer than the ground beside a hole stands on it and keeps the hole
     open."""
     truth = ground_depth(1.5, max_m=8.0)
-    fb = INTR.fx * INTR.baseline_m
-    depth = (fb / (fb / truth + np.where(np.arange(W) % 2 == 0, 0.6, -0.6)[None, :])).astype(np.float32)
+    depth = off_by_px(truth, np.where(np.arange(W) % 2 == 0, 0.6, -0.6)[None, :])
     open_, beside = np.s_[170:176, 60:70], np.s_[170:176, 240:250]      # about 4 m away
-    depth[176:180, 252:262] = fb / (fb / truth[176:180, 252:262] + 1.5)  # a low box beside the second
+    depth[176:180, 252:262] = off_by_px(truth[176:180, 252:262], 1.5)   # a low box beside the second
     holes = np.zeros((H, W), np.uint8)
     for gap in (open_, beside):
         depth[gap] = np.nan
         holes[gap] = 255
-    plane = G.GroundPlane(0.0, 1.0 / (INTR.fy * 1.5), -INTR.cy / (INTR.fy * 1.5), 1000)   # the true ground
-    fill, _, z = G.ground_step(depth, holes, plane, INTR)
+    fill, _, z = G.ground_step(depth, holes, TRUE_GROUND, INTR)
     assert (fill[open_] > 0).all()
     np.testing.assert_allclose(z[open_], truth[open_], rtol=1e-4)
     assert not fill[beside].any()

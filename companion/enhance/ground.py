@@ -46,7 +46,7 @@ INLIER_PX = 1.0             # ... and within this much disparity of it: near, wh
 MIN_INLIER_SHARE = 0.08     # ... and the plane must hold this share of the samples (and >= 100)
 SUPPORT_PX = 1.0            # a measurement within this much disparity of the plane is ground seen around a
                             # pixel (ground_step): the matcher's error is in pixels, and at range the fit's
-                            # few per cent is a fraction of one (at 6 m, 3 % is 0.1 px)
+                            # 3 % is a fraction of one (the simulated ZED at 6 m: 0.15 px)
 MAX_BEYOND = 2.5            # more measurements beyond the plane than this x those on it: not the ground
 BEYOND_REL = 0.05           # beyond the ground: farther than it by more than this (as OBSTACLE_REL) ...
 BEYOND_PX = 0.5             # ... and this much disparity (the matcher's sub-pixel noise, as consensus's fills)
