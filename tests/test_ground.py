@@ -206,6 +206,18 @@ def test_what_lies_beyond_the_ground_comes_back_to_it():
     np.testing.assert_array_equal(no_down.depth_m[202:204, 102:108], off.depth_m[202:204, 102:108])
 
 
+def bound_left_not_right(depth, truth, left, right):
+    """Far readings (3x the ground) placed at ``left`` and ``right``: the true ground's bound brings the
+    left one back to the ground and leaves the right one. Returns the bound mask."""
+    for where in (left, right):
+        depth[where] = 3.0 * truth[where]
+    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), TRUE_GROUND, INTR)
+    assert (over[left] > 0).all()
+    np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
+    assert not over[right].any()
+    return over
+
+
 def test_the_bound_holds_only_where_the_ground_is_measured_around_it():
     """A plane can be wrong where the floor is barely measured (at 3 lux, a room's floor: planes 0.3-0.55
     m too high, docs/models.md). So a depth beyond the ground moves to it only with ground measurements
@@ -214,13 +226,7 @@ def test_the_bound_holds_only_where_the_ground_is_measured_around_it():
     truth = ground_depth(1.5)
     depth = truth.copy()
     depth[:, W // 2:] = np.nan                                     # the right half's ground unmeasured
-    left, right = np.s_[200:204, 60:66], np.s_[200:204, 250:256]
-    for where in (left, right):
-        depth[where] = 3.0 * truth[where]
-    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), TRUE_GROUND, INTR)
-    assert (over[left] > 0).all()
-    np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
-    assert not over[right].any()
+    over = bound_left_not_right(depth, truth, np.s_[200:204, 60:66], np.s_[200:204, 250:256])
     assert not over[:, W // 2:].any()
 
 
@@ -232,13 +238,7 @@ def test_ground_seen_around_a_pixel_is_within_a_pixel_of_disparity():
     truth = ground_depth(1.5, max_m=8.0)
     cols = np.arange(W)[None, :]
     depth = off_by_px(truth, np.where(cols < W // 2, 0.4, 1.5) * np.where(cols % 2 == 0, 1.0, -1.0))
-    left, right = np.s_[170:176, 60:66], np.s_[170:176, 250:256]       # about 4 m away
-    for where in (left, right):
-        depth[where] = 3.0 * truth[where]
-    _, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), TRUE_GROUND, INTR)
-    assert (over[left] > 0).all()
-    np.testing.assert_allclose(z[left], truth[left], rtol=1e-4)
-    assert not over[right].any()
+    bound_left_not_right(depth, truth, np.s_[170:176, 60:66], np.s_[170:176, 250:256])   # about 4 m away
 
 
 def test_what_stands_on_the_ground_is_nearer_than_it_by_more_than_a_pixel():
