@@ -500,12 +500,12 @@ class Consensus:
             return out
         cv2.bitwise_and(holes, cv2.compare(out.depth_m, out.depth_m, cv2.CMP_NE), dst=holes)
         fill, over, z_ground = ground_step(out.depth_m, holes, plane, out.intrinsics)
-        if not (cv2.countNonZero(fill) or cv2.countNonZero(over)):
+        ground = cv2.bitwise_or(fill, over)                  # both take the ground's depth
+        if not cv2.countNonZero(ground):
             return out
         depth, conf = out.depth_m.copy(), out.confidence.copy()
-        cv2.copyTo(z_ground, fill, depth)
-        cv2.copyTo(z_ground, over, depth)
-        conf[(fill > 0) | (over > 0)] = GROUND_CONFIDENCE     # the plane's value, not the camera's
+        cv2.copyTo(z_ground, ground, depth)
+        conf[ground > 0] = GROUND_CONFIDENCE                 # the plane's value, not the camera's
         return out.with_depth(depth, conf)
 
     def _spatial(self, frame: DepthFrame) -> DepthFrame:
