@@ -132,9 +132,13 @@ def test_holes_on_the_ground_take_the_planes_depth():
     out = run(depth)
     ground = np.isclose(out.confidence, G.CONFIDENCE, rtol=0, atol=1e-6)
     assert np.isfinite(out.depth_m[holes]).all()        # consensus's own fills or the ground's
-    # The plane's depth: within 1 % of the truth (its fit reads consensus's smoothed measurements, and
-    # a 15x15 mean cut at the image's bottom edge is a little farther there).
-    np.testing.assert_allclose(out.depth_m[ground], truth[ground], rtol=0.01)
+    # The plane's depth: in the holes within 1 % of the truth (its fit reads consensus's smoothed
+    # measurements, and a 15x15 mean cut at the image's bottom edge is a little farther there); the
+    # ground measured takes it too, out to 19.5 m, within 0.05 px of disparity.
+    np.testing.assert_allclose(out.depth_m[ground & holes], truth[ground & holes], rtol=0.01)
+    fb = INTR.fx * INTR.baseline_m
+    np.testing.assert_allclose(fb / out.depth_m[ground], fb / truth[ground], rtol=0, atol=0.05)
+    assert ground[~holes].sum() > 10 * holes.sum()
     assert ground[201:209, 154:166].all()                                          # the gap's middle
     for off in (run(depth, ground=False), run(depth, down=None)):
         assert np.isnan(off.depth_m[203:207, 156:164]).all()     # consensus's own fills leave it open
@@ -188,19 +192,23 @@ def test_down_comes_from_the_attitude_and_the_mount():
 
 def test_what_lies_beyond_the_ground_comes_back_to_it():
     """Far mismatches below the horizon (a patch reading three times the ground's depth) take the
-    ground's depth, with the ground's confidence; what is on the ground or stands on it, what lies above
-    the horizon, and what is beyond the ground by less than BEYOND_REL / BEYOND_PX keep their values."""
+    ground's depth, with the ground's confidence; what stands on the ground, what lies above the
+    horizon, and what is beyond the ground by less than BEYOND_REL / BEYOND_PX beside something
+    standing keep their values. Away from anything standing, that last is ground seen and takes the
+    plane's depth like the rest of the floor."""
     truth = ground_depth(1.5)
     depth = truth.copy()
     depth[200:206, 100:110] = 3.0 * truth[200:206, 100:110]      # a far mismatch on the ground
-    depth[200:206, 200:210] = 1.03 * truth[200:206, 200:210]     # within the tolerance
+    depth[200:206, 180:190] = 1.03 * truth[200:206, 180:190]     # within the tolerance, open floor
+    depth[200:206, 236:244] = 1.03 * truth[200:206, 236:244]     # ... and beside the post
     depth[150:230, 250:260] = 2.0                                # a post standing on the ground
     depth[40:60, 40:60] = 12.0                                   # above the horizon: a wall, say
     out, off = run(depth), run(depth, ground=False)
-    np.testing.assert_allclose(out.depth_m[202:204, 102:108], truth[202:204, 102:108], rtol=0.01)
-    assert np.allclose(out.confidence[202:204, 102:108], G.CONFIDENCE)
+    for back in (np.s_[202:204, 102:108], np.s_[202:204, 182:188]):
+        np.testing.assert_allclose(out.depth_m[back], truth[back], rtol=0.01)
+        assert np.allclose(out.confidence[back], G.CONFIDENCE)
     assert (off.depth_m[202:204, 102:108] > 2.5 * truth[202:204, 102:108]).all()   # consensus alone keeps it
-    for keep in (np.s_[202:204, 202:208], np.s_[160:220, 252:258], np.s_[45:55, 45:55]):
+    for keep in (np.s_[202:204, 238:242], np.s_[160:220, 252:258], np.s_[45:55, 45:55]):
         np.testing.assert_array_equal(out.depth_m[keep], off.depth_m[keep])
     no_down = run(depth, down=None)
     np.testing.assert_array_equal(no_down.depth_m[202:204, 102:108], off.depth_m[202:204, 102:108])
@@ -257,3 +265,30 @@ def test_what_stands_on_the_ground_is_nearer_than_it_by_more_than_a_pixel():
     assert (fill[open_] > 0).all()
     np.testing.assert_allclose(z[open_], truth[open_], rtol=1e-4)
     assert not fill[beside].any()
+
+
+def test_the_ground_seen_takes_the_planes_depth():
+    """The plane is fitted to thousands of measurements, so it is less noisy than any one: a floor read
+    up to 0.8 px off at random (at 4 m, 17 %) takes the plane's depth, except around something standing
+    on it, where the floor keeps its measurements (all but those the bound brings back: farther than
+    the ground by more than BEYOND_PX)."""
+    rng = np.random.default_rng(7)
+    truth = ground_depth(1.5, max_m=8.0)
+    depth = off_by_px(truth, rng.uniform(-0.8, 0.8, (H, W)))
+    box, beside = np.s_[150:180, 250:260], np.s_[160:185, 263:268]
+    depth[box] = truth[180, 255]                     # a box's face, standing on the floor at row 180
+    open_floor = np.s_[170:230, 40:200]
+    fill, over, z = G.ground_step(depth, np.zeros((H, W), np.uint8), TRUE_GROUND, INTR)
+    assert (fill[open_floor] > 0).all()
+    np.testing.assert_allclose(z[open_floor], truth[open_floor], rtol=1e-4)
+    assert not fill[box].any() and not fill[beside].any()
+    # The whole enhancer, with the plane it fits itself: nearer the truth than its smoothing alone.
+    fb = INTR.fx * INTR.baseline_m
+    def err_px(out):
+        return np.abs(fb / out.depth_m[open_floor] - fb / truth[open_floor]).mean()
+    out, off = run(depth), run(depth, ground=False)
+    assert np.isclose(out.confidence[open_floor], G.CONFIDENCE).all()
+    assert err_px(out) < 0.5 * err_px(off)
+    kept = ~np.isclose(out.confidence[beside], G.CONFIDENCE)
+    assert kept.mean() > 0.6
+    np.testing.assert_array_equal(out.depth_m[beside][kept], off.depth_m[beside][kept])

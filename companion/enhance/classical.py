@@ -361,8 +361,10 @@ class Consensus:
     3. Where the frame knows which way is down (``frame.down``, from the vehicle's attitude;
        ``enhancer.ground``), a hole still left takes the depth of the ground plane fitted to the
        frame's measurements, where ground is measured on all four sides of it within 20 px and
-       nothing standing on the ground is near; and, where ground is measured around it in the same
-       way, a depth beyond that ground by more than 5 % and 0.5 px of disparity takes the ground's
+       nothing standing on the ground is near, and so does a depth within 1 px of disparity of
+       that ground (the plane is less noisy than any one measurement; with the guard off only where
+       the plane is nearer); and, where ground is measured around it in the same way, a depth beyond
+       that ground by more than 5 % and 0.5 px of disparity takes the ground's
        (companion/enhance/ground.py). At 3 lux the matcher leaves most of a lawn or a floor
        unmeasured, and what it reads beyond the ground is a mismatch.
     Parameters were chosen on the training scenes (docs/models.md), step 3's on validation draws.
@@ -488,11 +490,11 @@ class Consensus:
             out = self._ground_fill(out, cv2.compare(depth_in, depth_in, cv2.CMP_NE))   # NaN in the input
         return out
 
-    @staticmethod
-    def _ground_fill(out: DepthFrame, holes: np.ndarray) -> DepthFrame:
+    def _ground_fill(self, out: DepthFrame, holes: np.ndarray) -> DepthFrame:
         """3. Where the frame knows which way is down (``frame.down``: the pipeline's attitude), the
-        holes still left on the ground take the depth of the frame's ground plane, and what lies
-        beyond the ground comes back to it (companion/enhance/ground.py)."""
+        holes still left on the ground and the ground's own measurements take the depth of the
+        frame's ground plane, and what lies beyond the ground comes back to it
+        (companion/enhance/ground.py)."""
         # Fitted to the measurements only: a fill of step 2 is its nearest neighbour's value, which on
         # the ground is the row below's, nearer.
         plane = fit_ground(out.depth_m, out.intrinsics, out.down, cv2.compare(out.confidence, 1.0, cv2.CMP_GE))
@@ -501,6 +503,8 @@ class Consensus:
         cv2.bitwise_and(holes, cv2.compare(out.depth_m, out.depth_m, cv2.CMP_NE), dst=holes)
         fill, over, z_ground = ground_step(out.depth_m, holes, plane, out.intrinsics)
         ground = cv2.bitwise_or(fill, over)                  # both take the ground's depth
+        if not self.cfg.guard:      # then nothing else keeps a sector from reading farther than measured
+            cv2.bitwise_and(ground, cv2.bitwise_not(cv2.compare(z_ground, out.depth_m, cv2.CMP_GT)), dst=ground)
         if not cv2.countNonZero(ground):
             return out
         depth, conf = out.depth_m.copy(), out.confidence.copy()

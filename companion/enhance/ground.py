@@ -14,15 +14,16 @@ of disparity of the plane) lie on all four sides of a pixel within ``WINDOW_PX``
 interpolates between ground seen around it, never extrapolates) and the ground there is nearer than
 ``HORIZON_M`` (``ground_step``):
 
-- a hole takes it where the plane is nearer than ``MAX_FILL_M``, no measurement within ``WINDOW_PX``
-  // 2 px is nearer than the ground by more than ``OBSTACLE_REL`` and ``OBSTACLE_PX`` or lies where
-  the ground is beyond ``HORIZON_M`` (a wall, a post, a parked car: what stands on the ground hides
-  it), and none is too close (-inf);
+- a hole, or a measurement of the ground itself (within ``SUPPORT_PX`` of it: the plane is less noisy
+  than any one measurement), takes it where the plane is nearer than ``MAX_FILL_M``, no measurement
+  within ``WINDOW_PX`` // 2 px is nearer than the ground by more than ``OBSTACLE_REL`` and
+  ``OBSTACLE_PX`` or lies where the ground is beyond ``HORIZON_M`` (a wall, a post, a parked car: what
+  stands on the ground hides it), and none is too close (-inf);
 - a depth beyond it by more than ``BEYOND_REL`` and ``BEYOND_PX`` takes it: nothing is seen through
   the ground, and whatever the ray really meets lies at or before it.
 
 Chosen on validation draws (docs/models.md, "The ground under the holes", "The ground's bound" and
-"The ground in pixels of disparity").
+"The ground in pixels of disparity", "The ground seen takes the plane's depth").
 Pure: the fit's samples come from a generator seeded the same every call, so one input always gives
 one output (replay is exact).
 """
@@ -183,8 +184,9 @@ def _down_dot_ray(down: np.ndarray, intr: Intrinsics, shape: tuple[int, int]) ->
 
 def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
                 intr: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where the ground fills a hole, and where it bounds a depth read beyond it: returns (fill mask,
-    bound mask, both uint8 0/255; the ground's depth in metres, float32, meaningful inside either).
+    """Where the ground fills a hole or replaces a measurement of itself, and where it bounds a depth
+    read beyond it: returns (fill mask, bound mask, both uint8 0/255; the ground's depth in metres,
+    float32, meaningful inside either).
 
     ``depth_m`` is the enhanced depth so far (its measurements decide obstacles, support, and what
     lies beyond the ground); ``holes`` (uint8 0/255) the pixels that may be filled. Both need ground
@@ -227,8 +229,12 @@ def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
     standing = cv2.bitwise_or(near, cv2.bitwise_not(ground_ok))
     cv2.bitwise_and(standing, measured, dst=standing)
     cv2.bitwise_or(standing, cv2.compare(d, -np.inf, cv2.CMP_EQ), dst=standing)
+    # A hole takes the plane's depth, and so does ground seen: the plane is fitted to thousands of
+    # measurements, less noisy than any one of them (at 3 lux 40-47 % of those at 2.5-7.5 m are off by
+    # more than 0.5 px).
     roi = fill[y0:]
-    cv2.bitwise_and(holes[y0:], surrounded, dst=roi)
+    cv2.bitwise_or(holes[y0:], on_ground, dst=roi)
+    cv2.bitwise_and(roi, surrounded, dst=roi)
     cv2.bitwise_and(roi, cv2.compare(q_ground, 1.0 / MAX_FILL_M, cv2.CMP_GT), dst=roi)
     cv2.bitwise_and(roi, cv2.bitwise_not(cv2.dilate(standing, np.ones((WINDOW_PX, WINDOW_PX), np.uint8))), dst=roi)
     # A depth beyond the ground by more than BEYOND_REL and BEYOND_PX: nothing is seen through the
