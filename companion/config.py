@@ -143,7 +143,8 @@ class EnhancerConfig:
                                 "off, consensus smooths only nearer (docs/models.md, 'The sector guard')")
     ground: bool = setting(True, "consensus fits the ground plane the frame's measurements show, level where the "
                                  "vehicle's ATTITUDE says, and where ground is measured all around a pixel fills "
-                                 "a hole there with it or brings a depth read beyond it back to it; no attitude, "
+                                 "a hole there with it, gives a measurement of the ground its depth, or brings a "
+                                 "depth read beyond it back to it; no attitude, "
                                  "no ground step (docs/models.md, 'The ground under the holes', 'The ground's bound')")
 
 
