@@ -292,3 +292,10 @@ def test_the_ground_seen_takes_the_planes_depth():
     kept = ~np.isclose(out.confidence[beside], G.CONFIDENCE)
     assert kept.mean() > 0.6
     np.testing.assert_array_equal(out.depth_m[beside][kept], off.depth_m[beside][kept])
+    # With the sector guard off, nothing else keeps a sector from reading farther than measured: the
+    # plane's depth is taken only where it is nearer.
+    unguarded = run(depth, guard=False)
+    floor_in, floor_out = depth[open_floor], unguarded.depth_m[open_floor]
+    assert (floor_out <= floor_in).all()
+    taken = np.isclose(unguarded.confidence[open_floor], G.CONFIDENCE)
+    assert 0.3 < taken.mean() < 0.7 and (floor_out[taken] < floor_in[taken]).all()

@@ -230,8 +230,8 @@ def ground_step(depth_m: np.ndarray, holes: np.ndarray, plane: GroundPlane,
     cv2.bitwise_and(standing, measured, dst=standing)
     cv2.bitwise_or(standing, cv2.compare(d, -np.inf, cv2.CMP_EQ), dst=standing)
     # A hole takes the plane's depth, and so does ground seen: the plane is fitted to thousands of
-    # measurements, less noisy than any one of them (at 3 lux 40-47 % of those at 2.5-7.5 m are off by
-    # more than 0.5 px).
+    # measurements, less noisy than any one of them (on the simulated park at 3 lux, 40-47 % of those at
+    # 2.5-7.5 m are off by more than 0.5 px).
     roi = fill[y0:]
     cv2.bitwise_or(holes[y0:], on_ground, dst=roi)
     cv2.bitwise_and(roi, surrounded, dst=roi)
