@@ -15,7 +15,7 @@ Coordinate conventions (used by every stage):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -87,9 +87,8 @@ class DepthFrame:
     down: tuple[float, float, float] | None = None
 
     def with_depth(self, depth_m: np.ndarray, confidence: np.ndarray | None = None) -> "DepthFrame":
-        return DepthFrame(self.t_s, depth_m, self.intrinsics, self.mount, self.source, self.seq,
-                          self.left_grey, self.right_grey,
-                          confidence if confidence is not None else self.confidence, self.still, self.down)
+        """The same frame with new depth (and confidence, when given); every other field kept."""
+        return replace(self, depth_m=depth_m, confidence=self.confidence if confidence is None else confidence)
 
 
 @dataclass(frozen=True)
@@ -167,7 +166,12 @@ def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     return rot_y(pitch_rad) @ rot_x(roll_rad)
 
 
+def camera_from_level(roll_rad: float, pitch_rad: float, mount: Mount, v_level: np.ndarray) -> np.ndarray:
+    """A direction in the yaw-free levelled frame (x forward, z down), in the camera's optical frame."""
+    return body_from_camera(mount).T @ (level_from_body(roll_rad, pitch_rad).T @ v_level)
+
+
 def down_in_camera(roll_rad: float, pitch_rad: float, mount: Mount) -> tuple[float, float, float]:
     """The unit gravity direction in the camera's optical frame, for this attitude and mount."""
-    d = body_from_camera(mount).T @ (level_from_body(roll_rad, pitch_rad).T @ np.array([0.0, 0.0, 1.0]))
+    d = camera_from_level(roll_rad, pitch_rad, mount, np.array([0.0, 0.0, 1.0]))
     return (float(d[0]), float(d[1]), float(d[2]))
