@@ -166,12 +166,7 @@ def level_from_body(roll_rad: float, pitch_rad: float) -> np.ndarray:
     return rot_y(pitch_rad) @ rot_x(roll_rad)
 
 
-def camera_from_level(roll_rad: float, pitch_rad: float, mount: Mount, v_level: np.ndarray) -> np.ndarray:
-    """A direction in the yaw-free levelled frame (x forward, z down), in the camera's optical frame."""
-    return body_from_camera(mount).T @ (level_from_body(roll_rad, pitch_rad).T @ v_level)
-
-
 def down_in_camera(roll_rad: float, pitch_rad: float, mount: Mount) -> tuple[float, float, float]:
     """The unit gravity direction in the camera's optical frame, for this attitude and mount."""
-    d = camera_from_level(roll_rad, pitch_rad, mount, np.array([0.0, 0.0, 1.0]))
+    d = body_from_camera(mount).T @ (level_from_body(roll_rad, pitch_rad).T @ np.array([0.0, 0.0, 1.0]))
     return (float(d[0]), float(d[1]), float(d[2]))

@@ -73,8 +73,7 @@ import cv2
 import numpy as np
 
 from .config import CameraConfig, FusionConfig, RangefinderConfig
-from .frame import (Attitude, DepthFrame, Intrinsics, Mount, RangeSample, body_from_camera, camera_from_level,
-                    level_from_body)
+from .frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample, body_from_camera, level_from_body
 
 STATES = ("fused", "holding", "disagree", "unfused")
 
@@ -135,7 +134,8 @@ def ground_plane_camera(range_m: float, roll_rad: float, pitch_rad: float, laser
     n_b = level_from_body(roll_rad, pitch_rad).T @ n_level
     hit_b = laser_pos_b + range_m * np.array([0.0, 0.0, 1.0])
     cam_b = np.array([mount.x_m, mount.y_m, mount.z_m])
-    return camera_from_level(roll_rad, pitch_rad, mount, n_level), float(n_b @ hit_b - n_b @ cam_b)
+    r_bc = body_from_camera(mount)
+    return r_bc.T @ n_b, float(n_b @ hit_b - n_b @ cam_b)
 
 
 def predicted_ground_depth(n_cam: np.ndarray, d_m: float, xn: np.ndarray, yn: np.ndarray,
