@@ -33,7 +33,8 @@ Scene file (TOML; JSON with the same keys also works)::
 
 Texture kinds: ``noise`` (1/f^beta, seed, beta), ``checker``, ``bricks``, ``stripes``, ``flat``,
 ``image`` (``path`` to a real 8-bit image, e.g. one from ../shared/data, tiled ``size_m`` wide; a
-relative path is relative to the scene file).
+relative path is relative to the scene file). Every tile repeats every ``size_m``; ``periodic = false``
+(``noise`` and ``image``) makes the pattern never repeat, as grass or concrete does not.
 """
 
 from __future__ import annotations
@@ -52,33 +53,51 @@ from companion.errors import DataError
 SCENE_DIR = Path(__file__).resolve().parent / "scenes"
 TEX_PX = 256            # texture tile side, texels
 MIP_LEVELS = 6          # pre-blurred copies for distant surfaces (anti-aliasing)
+# periodic = false: the second copy's scale and rotation (incommensurate with the first)
+_GOLDEN = (1.0 + math.sqrt(5.0)) / 2.0
+_COS, _SIN = np.float32(math.cos(0.61)), np.float32(math.sin(0.61))     # 35 degrees: no axis shared
+_HALF_SQRT2 = np.float32(math.sqrt(0.5))                                  # keeps the pattern's variance
 
 
 # --------------------------------------------------------------------------------------------- textures
 @dataclass
 class Texture:
-    """A periodic pattern in [-1, 1], ``size_m`` metres per tile, with blurred levels for distance."""
+    """A pattern in [-1, 1], ``size_m`` metres per tile, with blurred levels for distance.
+
+    The tile repeats every ``size_m``. With ``periodic`` False (``noise`` and ``image`` only) a second
+    copy, rotated and at 1/1.618 the scale, is added: two incommensurate periods never line up, so the
+    sum does not repeat and a matcher cannot lock onto the next tile (docs/simulation.md, "Limits")."""
 
     kind: str
     size_m: float
     contrast: float
     levels: list[np.ndarray] = field(repr=False)
+    periodic: bool = True
 
     def sample(self, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
         """Pattern value at surface coordinates (metres), filtered for a pixel footprint (metres)."""
         if self.kind == "flat" or u_m.size == 0:
             return np.zeros(u_m.shape, np.float32)
+        u, v, footprint = u_m.reshape(-1), v_m.reshape(-1), footprint_m.reshape(-1)
         scale = TEX_PX / self.size_m
-        x = np.mod(u_m.reshape(-1) * np.float32(scale), TEX_PX).astype(np.float32)
-        y = np.mod(v_m.reshape(-1) * np.float32(scale), TEX_PX).astype(np.float32)
-        level = np.clip(np.floor(np.log2(np.maximum(footprint_m.reshape(-1) * scale, 1e-6))) + 1,
-                        0, MIP_LEVELS - 1).astype(np.int8)
+        out = self._lookup(u * np.float32(scale), v * np.float32(scale), footprint * scale)
+        if not self.periodic:
+            a = np.float32(scale / _GOLDEN)
+            out = (out + self._lookup((_COS * u - _SIN * v) * a + np.float32(37.3),
+                                      (_SIN * u + _COS * v) * a + np.float32(91.7), footprint * a)) * _HALF_SQRT2
+        return out.reshape(u_m.shape)
+
+    def _lookup(self, x_tex: np.ndarray, y_tex: np.ndarray, footprint_tex: np.ndarray) -> np.ndarray:
+        """Bilinear lookup at texel coordinates (1-D), in the blurred level that fits the footprint."""
+        x = np.mod(x_tex, TEX_PX).astype(np.float32)
+        y = np.mod(y_tex, TEX_PX).astype(np.float32)
+        level = np.clip(np.floor(np.log2(np.maximum(footprint_tex, 1e-6))) + 1, 0, MIP_LEVELS - 1).astype(np.int8)
         out = np.empty(x.size, np.float32)
         levels_used = np.unique(level)
         for k in levels_used:                        # bilinear lookup in the level for this distance
             sel = slice(None) if len(levels_used) == 1 else np.flatnonzero(level == k)
             out[sel] = _remap_wrap(self.levels[k], x[sel], y[sel])
-        return out.reshape(u_m.shape)
+        return out
 
 
 def _remap_wrap(tile: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -144,6 +163,12 @@ def make_texture(spec: dict | None, where: str = "texture", base_dir: Path | Non
     size_m = float(spec.get("size_m", 1.0))
     if not size_m > 0:
         raise DataError(f"{where}: size_m = {size_m}: must be > 0")
+    periodic = spec.get("periodic", True)
+    if not isinstance(periodic, bool):
+        raise DataError(f"{where}: periodic = {periodic!r}: must be true or false")
+    if not periodic and spec.get("kind", "noise") not in ("noise", "image"):
+        raise DataError(f"{where}: periodic = false is for kind 'noise' or 'image'; "
+                        f"{spec.get('kind')!r} is a repeated pattern by design")
     base = np.clip(_pattern(spec, where, base_dir), -1.0, 1.0).astype(np.float32)
     levels = [base]
     for k in range(1, MIP_LEVELS):
@@ -151,7 +176,7 @@ def make_texture(spec: dict | None, where: str = "texture", base_dir: Path | Non
         pad = int(min(TEX_PX // 2, math.ceil(3 * sigma)))      # wrap so the blurred tile still tiles
         wide = np.pad(base, pad, mode="wrap")
         levels.append(np.ascontiguousarray(cv2.GaussianBlur(wide, (0, 0), sigma)[pad:-pad, pad:-pad]))
-    return Texture(spec.get("kind", "noise"), size_m, float(spec.get("contrast", 0.6)), levels)
+    return Texture(spec.get("kind", "noise"), size_m, float(spec.get("contrast", 0.6)), levels, periodic)
 
 
 # ------------------------------------------------------------------------------------------- primitives

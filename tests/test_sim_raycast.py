@@ -173,3 +173,46 @@ def test_outdoor_scenes_are_where_their_files_say(name, ahead_m):
             for yaw_deg in (a0, 0.0, a1):
                 d, *_ = render_pair(scene, x, y, math.radians(yaw_deg), h0)
                 assert np.nanmin(d[:int(k.cy) - 5]) > 1.0   # above the horizon: no primitive within 1 m
+
+
+def test_periodic_false_textures_do_not_repeat_and_bad_values_name_the_key():
+    from sitl.scene import make_texture
+    u, v = np.meshgrid(np.linspace(0.0, 3.0, 200, dtype=np.float32), np.linspace(0.0, 2.0, 100, dtype=np.float32))
+    fp = np.full(u.shape, 0.004, np.float32)
+    for kind, extra in (("noise", {"seed": 3}),
+                        ("image", {"path": str(SHARED_DATA / "middlebury2014" / "Teddy" / "im0.png")})):
+        tiled = make_texture({"kind": kind, "size_m": 1.0, **extra})
+        free = make_texture({"kind": kind, "size_m": 1.0, "periodic": False, **extra})
+        # one tile over, the tiled pattern is itself again; the non-periodic one is not
+        assert np.allclose(tiled.sample(u + 1.0, v, fp), tiled.sample(u, v, fp), atol=1e-3)
+        a, b = free.sample(u, v, fp).ravel(), free.sample(u + 1.0, v + 1.0, fp).ravel()
+        assert np.corrcoef(a, b)[0, 1] < 0.7
+        assert 0.7 < free.sample(u, v, fp).std() / tiled.sample(u, v, fp).std() < 1.3   # same contrast
+    with pytest.raises(DataError, match="periodic = 'no'"):
+        make_texture({"kind": "noise", "periodic": "no"}, "primitive 0 (wall) texture")
+    with pytest.raises(DataError, match="primitive 0 .wall. texture: periodic = false is for kind 'noise'"):
+        make_texture({"kind": "bricks", "periodic": False}, "primitive 0 (wall) texture")
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_a_far_wall_aliases_at_its_tile_period_only_when_the_texture_repeats(periodic):
+    """A flat wall 15 m away, 1.6 m tiles: at 640x360 one tile spans 28 px, inside SGBM's 64. In the
+    dark SGBM matches part of a repeating wall one tile off (disparity 28 + 2 px: a phantom at 1 m);
+    the same wall without a period has no such matches (docs/simulation.md, "Limits")."""
+    scene = _scene({"kind": "plane", "point": [15, 0, 0], "normal": [-1, 0, 0], "reflectance": 0.5,
+                    "texture": {"kind": "noise", "size_m": 1.6, "contrast": 0.8, "seed": 42, "periodic": periodic}})
+    cam = StereoCamera(scene)
+    fb = cam.intrinsics.fx * cam.intrinsics.baseline_m
+    err_px = []
+    for seed in range(3):                       # three exposures: the share varies 2-17 % between them
+        frame = cam.capture(VehicleState(0.0, (0.0, 0.0, -1.0)), 0.0, 3.0, np.random.default_rng(seed))
+        ok = np.isfinite(frame.depth_m) & np.isfinite(frame.truth_m)
+        assert ok.mean() > 0.4
+        err_px.append(fb / frame.depth_m[ok] - fb / frame.truth_m[ok])
+    err_px = np.concatenate(err_px)
+    gross = np.abs(err_px) > 3.0
+    aliased = np.abs(err_px - cam.intrinsics.fx * 1.6 / 15.0) < 2.0    # one tile (28 px) off
+    if periodic:
+        assert aliased.mean() > 0.03 and aliased.sum() > 0.8 * gross.sum()
+    else:
+        assert gross.mean() < 0.002
