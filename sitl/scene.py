@@ -167,8 +167,7 @@ def make_texture(spec: dict | None, where: str = "texture", base_dir: Path | Non
     if not isinstance(periodic, bool):
         raise DataError(f"{where}: periodic = {periodic!r}: must be true or false")
     if not periodic and spec.get("kind", "noise") not in ("noise", "image"):
-        raise DataError(f"{where}: periodic = false is for kind 'noise' or 'image'; "
-                        f"{spec.get('kind')!r} is a repeated pattern by design")
+        raise DataError(f"{where}: periodic = false is for kind 'noise' or 'image', not {spec.get('kind')!r}")
     base = np.clip(_pattern(spec, where, base_dir), -1.0, 1.0).astype(np.float32)
     levels = [base]
     for k in range(1, MIP_LEVELS):

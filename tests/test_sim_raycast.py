@@ -9,7 +9,7 @@ from companion.errors import DataError
 from companion.frame import Intrinsics, Mount
 from sitl.camera import HD720, RES_640x360, VGA, StereoCamera, intrinsics_for
 from sitl.raycast import cast, render
-from sitl.scene import get_scene, scene_from_dict
+from sitl.scene import get_scene, make_texture, scene_from_dict
 from sitl.vehicle import BODY_FROM_OPTICAL, VehicleState, rot_zyx
 from tests.conftest import SHARED_DATA
 
@@ -176,7 +176,6 @@ def test_outdoor_scenes_are_where_their_files_say(name, ahead_m):
 
 
 def test_periodic_false_textures_do_not_repeat_and_bad_values_name_the_key():
-    from sitl.scene import make_texture
     u, v = np.meshgrid(np.linspace(0.0, 3.0, 200, dtype=np.float32), np.linspace(0.0, 2.0, 100, dtype=np.float32))
     fp = np.full(u.shape, 0.004, np.float32)
     for kind, extra in (("noise", {"seed": 3}),
@@ -190,7 +189,7 @@ def test_periodic_false_textures_do_not_repeat_and_bad_values_name_the_key():
         assert 0.7 < free.sample(u, v, fp).std() / tiled.sample(u, v, fp).std() < 1.3   # same contrast
     with pytest.raises(DataError, match="periodic = 'no'"):
         make_texture({"kind": "noise", "periodic": "no"}, "primitive 0 (wall) texture")
-    with pytest.raises(DataError, match="primitive 0 .wall. texture: periodic = false is for kind 'noise'"):
+    with pytest.raises(DataError, match="primitive 0 .wall. texture: periodic = false is for kind 'noise' or 'image', not 'bricks'"):
         make_texture({"kind": "bricks", "periodic": False}, "primitive 0 (wall) texture")
 
 
