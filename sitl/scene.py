@@ -163,19 +163,20 @@ def make_texture(spec: dict | None, where: str = "texture", base_dir: Path | Non
     size_m = float(spec.get("size_m", 1.0))
     if not size_m > 0:
         raise DataError(f"{where}: size_m = {size_m}: must be > 0")
+    kind = spec.get("kind", "noise")
+    base = np.clip(_pattern(spec, where, base_dir), -1.0, 1.0).astype(np.float32)   # an unknown kind says so first
     periodic = spec.get("periodic", True)
     if not isinstance(periodic, bool):
         raise DataError(f"{where}: periodic = {periodic!r}: must be true or false")
-    if not periodic and spec.get("kind", "noise") not in ("noise", "image"):
-        raise DataError(f"{where}: periodic = false is for kind 'noise' or 'image', not {spec.get('kind')!r}")
-    base = np.clip(_pattern(spec, where, base_dir), -1.0, 1.0).astype(np.float32)
+    if not periodic and kind not in ("noise", "image"):
+        raise DataError(f"{where}: periodic = false is for kind 'noise' or 'image', not {kind!r}")
     levels = [base]
     for k in range(1, MIP_LEVELS):
         sigma = 0.5 * 2 ** k
         pad = int(min(TEX_PX // 2, math.ceil(3 * sigma)))      # wrap so the blurred tile still tiles
         wide = np.pad(base, pad, mode="wrap")
         levels.append(np.ascontiguousarray(cv2.GaussianBlur(wide, (0, 0), sigma)[pad:-pad, pad:-pad]))
-    return Texture(spec.get("kind", "noise"), size_m, float(spec.get("contrast", 0.6)), levels, periodic)
+    return Texture(kind, size_m, float(spec.get("contrast", 0.6)), levels, periodic)
 
 
 # ------------------------------------------------------------------------------------------- primitives
