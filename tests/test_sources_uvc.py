@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.config import CameraConfig
+from companion.config import CameraConfig, load_config
 from companion.errors import SourceError, SourceUnavailable
 from companion.sources.uvc import Rectifier, UvcSource, read_zed_calibration, split_side_by_side
 from companion.stereo import MatcherParams, StereoMatcher
@@ -265,3 +265,20 @@ def test_a_search_range_short_of_min_depth_is_reported_at_open(caplog, num_dispa
         assert "camera.min_depth_m = 0.3" in messages[0] and "camera.num_disparities to 112" in messages[0]
     else:
         assert src.nearest_depth_m() < 0.3 and not messages
+
+
+def test_the_shipped_uvc_example_is_consistent_with_its_search_range(caplog):
+    """docs/examples/uvc_lidarlite_pixhawk.toml keeps the default 64 disparities, so its
+    camera.min_depth_m is what they reach (0.50 m) and the source has nothing to warn about."""
+    example = load_config(Path(__file__).parents[1] / "docs" / "examples" / "uvc_lidarlite_pixhawk.toml")
+    frame = np.hstack([cv2.imread(str(PAIRS / SCENES[0] / n)) for n in ("left.png", "right.png")])
+    frame = cv2.resize(frame, (1344, 376), interpolation=cv2.INTER_AREA)
+    clock = FakeClock()
+    src = UvcSource(dataclasses.replace(example.camera, path="", calibration_file=str(CONF)), clock,
+                    sleep=clock.sleep, capture=DyingCamera(frame, 3), live=True)
+    with caplog.at_level("WARNING", logger="companion.sources"):
+        src.open()
+        assert src.read(0.5) is not None
+    assert example.camera.num_disparities == 64
+    assert src.nearest_depth_m() == pytest.approx(example.camera.min_depth_m, rel=0.01)   # the source's own 1 %
+    assert not [r.getMessage() for r in caplog.records if r.name == "companion.sources"]
