@@ -7,7 +7,8 @@ ZED conventions of the result (float32 HxW, metres):
 - NaN   no match (occluded, untextured, rejected by the uniqueness / left-right / speckle checks, or in
         the left band where the right image has no partner);
 - -inf  closer than ``min_depth_m`` (only reachable when ``num_disparities`` covers it: with 64
-        disparities at 640x360 the nearest measurable depth is fx*B/63 ~ 0.50 m, below that SGBM does
+        disparities at 640x360 the nearest measurable depth is fx*B/63 ~ 0.50 m (fx 264 px, camera.py;
+        0.48 m at the 251 px of companion/enhance/simdata.py's views), below that SGBM does
         not find the true match and the pixel is usually NaN or wrong — as the real ZED is below 0.3 m);
 - +inf  farther than ``max_depth_m`` (disparity at or below fx*B/max_depth, including 0).
 """
