@@ -13,11 +13,10 @@ import math
 import numpy as np
 
 from companion.frame import DepthFrame, Intrinsics
+from sitl.simple_world import ZED_640x360
 
 from .data import Sample
 
-ZED_640x360 = Intrinsics(fx=264.0 * 640 / 672, fy=264.0 * 640 / 672, cx=319.5, cy=179.5,
-                         width=640, height=360, baseline_m=0.12)
 
 # x, y ranges (m, NED), yaw range (deg), camera height range (m) where each scene has free space.
 POSES = {"room": ((-0.5, 2.0), (-2.0, 2.0), (-45, 45), (0.8, 1.6)),
