@@ -240,10 +240,63 @@ def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids
         pts = o + ts[:, None] * d
         nrm = norm[sel]
         u, v, cos = surface_coords(prim, pts, d, 1.0 / nrm)
+        # The pixel's footprint on the surface: ts * nrm * pixel_rad across, that over cos along
+        # the ray's projection onto the surface.
         footprint = (ts * nrm) * np.float32(pixel_rad) / np.maximum(cos, np.float32(0.1))
         pattern = prim.texture.sample(u, v, footprint)
+        if scene.texture_filter == "anisotropic" and prim.texture.kind != "flat":
+            _anisotropic(prim, pts, d, nrm, footprint, (ts * nrm) * np.float32(pixel_rad), pattern)
         out[sel] = np.clip(prim.reflectance * (1.0 + prim.texture.contrast * pattern), 0.0, 1.0)
     return out
+
+
+MAX_TAPS = 8            # texture_filter = anisotropic: at most this many lookups along a footprint
+
+
+def _anisotropic(prim, pts: np.ndarray, d: np.ndarray, nrm: np.ndarray, along_m: np.ndarray,
+                 across_m: np.ndarray, pattern: np.ndarray) -> None:
+    """Re-sample, in place, where the footprint is elongated: the mean of n lookups spread along it,
+    each filtered for max(across, along / n), as a GPU's anisotropic filter does. An isotropic
+    lookup filters for the long axis, so a surface seen at a grazing angle (the ground, a corridor's
+    walls) loses the texture across it, which is the direction a stereo matcher needs on the ground."""
+    taps = np.clip(np.rint(along_m / np.maximum(across_m, np.float32(1e-9))), 1, MAX_TAPS).astype(np.int8)
+    if not (taps > 1).any():
+        return
+    normal = _surface_normal(prim, pts)
+    unit = d / nrm[:, None]
+    axis = unit - np.einsum("ij,ij->i", unit, normal)[:, None] * normal   # the ray's projection
+    axis /= np.maximum(np.sqrt(np.einsum("ij,ij->i", axis, axis)), np.float32(1e-9))[:, None]
+    inv_norm = 1.0 / nrm
+    for n in range(2, MAX_TAPS + 1):
+        sel = np.flatnonzero(taps == n)
+        if not sel.size:
+            continue
+        step = along_m[sel] / np.float32(n)
+        foot = np.maximum(across_m[sel], step)
+        acc = np.zeros(sel.size, np.float32)
+        for i in range(n):
+            off = (np.float32(i + 0.5 - n / 2.0) * step)[:, None] * axis[sel]
+            u, v, _ = surface_coords(prim, pts[sel] + off, d[sel], inv_norm[sel])
+            acc += prim.texture.sample(u, v, foot)
+        pattern[sel] = acc / np.float32(n)
+
+
+def _surface_normal(prim, points: np.ndarray) -> np.ndarray:
+    """Unit normals (N, 3) at points on one primitive (their sign is not defined)."""
+    if isinstance(prim, Plane):
+        return np.broadcast_to(prim.normal.astype(np.float32), points.shape)
+    if isinstance(prim, Box):
+        rot = prim.rot.astype(np.float32)
+        pl = _mat(points - prim.center.astype(np.float32), rot)
+        face = np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
+        return rot.T[face]                                   # the box's axis of that face, in the world
+    rel = np.stack([points[:, 0] - np.float32(prim.center[0]), points[:, 1] - np.float32(prim.center[1]),
+                    np.zeros(len(points), np.float32)], axis=1)
+    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+    cap = (np.abs(points[:, 2] - prim.z_top) < 1e-4) | (np.abs(points[:, 2] - prim.z_bottom) < 1e-4)
+    side = (r > prim.radius * 0.999) & ~cap
+    return np.where(side[:, None], rel / np.maximum(r, np.float32(1e-9))[:, None],
+                    np.array([0.0, 0.0, 1.0], np.float32))
 
 
 def render(scene: Scene, intr: Intrinsics, world_from_cam: np.ndarray, cam_pos: np.ndarray

@@ -12,6 +12,8 @@ Scene file (TOML; JSON with the same keys also works)::
 
     name = "room"
     background = 0.02                  # albedo of rays that hit nothing (night sky)
+    texture_filter = "isotropic"       # optional; "anisotropic" keeps the texture of surfaces seen at
+                                       # a grazing angle (docs/simulation.md, "Limits")
     [[primitive]]
     kind = "plane"                     # plane | box | cylinder
     name = "floor"
@@ -53,6 +55,9 @@ from companion.errors import DataError
 SCENE_DIR = Path(__file__).resolve().parent / "scenes"
 TEX_PX = 256            # texture tile side, texels
 MIP_LEVELS = 6          # pre-blurred copies for distant surfaces (anti-aliasing)
+# isotropic: one lookup, filtered for the footprint's long axis (the built-in scenes, so far);
+# anisotropic: several along it, each filtered for its short axis (sitl/raycast.py)
+TEXTURE_FILTERS = ("isotropic", "anisotropic")
 # periodic = false: the second copy's scale and rotation (incommensurate with the first)
 _GOLDEN = (1.0 + math.sqrt(5.0)) / 2.0
 _COS, _SIN = np.float32(math.cos(0.61)), np.float32(math.sin(0.61))     # 35 degrees: no axis shared
@@ -275,6 +280,7 @@ class Scene:
     primitives: list[Primitive]
     background: float = 0.02
     source: str = ""
+    texture_filter: str = "isotropic"      # or "anisotropic" (sitl/raycast.py, docs/simulation.md "Limits")
 
     def index(self, name: str) -> int:
         for i, p in enumerate(self.primitives):
@@ -292,7 +298,12 @@ def scene_from_dict(data: dict, source: str = "<dict>", base_dir: Path | None = 
         built = [make_primitive(p, i, base_dir) for i, p in enumerate(prims)]
     except DataError as exc:
         raise DataError(f"scene {source}: {exc}") from exc
-    return Scene(str(data.get("name", Path(source).stem)), built, float(data.get("background", 0.02)), source)
+    texture_filter = data.get("texture_filter", "isotropic")
+    if texture_filter not in TEXTURE_FILTERS:
+        raise DataError(f"scene {source}: texture_filter = {texture_filter!r}: must be one of "
+                        f"{', '.join(TEXTURE_FILTERS)}")
+    return Scene(str(data.get("name", Path(source).stem)), built, float(data.get("background", 0.02)), source,
+                 texture_filter)
 
 
 def load_scene(path: str | Path) -> Scene:

@@ -215,3 +215,48 @@ def test_a_far_wall_aliases_at_its_tile_period_only_when_the_texture_repeats(per
         assert aliased.mean() > 0.03 and aliased.sum() > 0.8 * gross.sum()
     else:
         assert gross.mean() < 0.002
+
+
+def _ground(texture_filter):
+    return scene_from_dict({"name": "ground", "background": 0.02, "texture_filter": texture_filter, "primitive": [
+        {"kind": "plane", "point": [0, 0, 0], "normal": [0, 0, -1], "reflectance": 0.25,
+         "texture": {"kind": "noise", "size_m": 1.5, "contrast": 0.45, "beta": 0.8, "seed": 41}}]})
+
+
+@pytest.mark.parametrize("texture_filter", ["isotropic", "anisotropic"])
+def test_grazing_ground_keeps_its_texture_only_with_the_anisotropic_filter(texture_filter):
+    """A level camera 1.5 m over textured ground, 30 lux: at 3.5-5.5 m a pixel's footprint is 2-4 times
+    longer along the ray than across. Filtered for the long axis (one isotropic lookup) the texture
+    across is blurred away and SGBM gets about a third of the ground within 0.5 px; with lookups
+    along the footprint, each filtered for the short axis, it gets most (docs/simulation.md, "Limits")."""
+    cam = StereoCamera(_ground(texture_filter))
+    fb = cam.intrinsics.fx * cam.intrinsics.baseline_m
+    within = []
+    for seed in range(2):
+        frame = cam.capture(VehicleState(0.0, (0.0, 0.0, -1.5)), 0.0, 30.0, np.random.default_rng(seed))
+        band = np.isfinite(frame.truth_m) & (frame.truth_m > 3.5) & (frame.truth_m < 5.5)
+        ok = band & np.isfinite(frame.depth_m) & (frame.depth_m > 0)
+        assert ok.sum() > 0.7 * band.sum()
+        within.append(np.abs(fb / frame.depth_m[ok] - fb / frame.truth_m[ok]) < 0.5)
+    share = np.concatenate(within).mean()
+    if texture_filter == "anisotropic":
+        assert share > 0.75
+    else:
+        assert share < 0.5
+
+
+def test_anisotropic_filter_changes_only_oblique_views_and_bad_values_name_the_key():
+    # A wall straight ahead: where the footprint is under 1.5 times longer than wide (the centre of
+    # the view), the anisotropic filter is the isotropic lookup exactly; toward the edges it differs.
+    wall = {"kind": "plane", "point": [4, 0, 0], "normal": [-1, 0, 0], "reflectance": 0.5,
+            "texture": {"kind": "noise", "size_m": 1.0, "seed": 5}}
+    views = []
+    for texture_filter in ("isotropic", "anisotropic"):
+        scene = scene_from_dict({"name": "w", "texture_filter": texture_filter, "primitive": [wall]})
+        views.append(render(scene, RES_640x360, BODY_FROM_OPTICAL, np.array([0.0, 0.0, -1.0]))[1])
+    u, v = _rays(RES_640x360)
+    head_on = 1.0 / np.sqrt(1.0 + u * u + v * v) > 0.7
+    np.testing.assert_array_equal(views[0][head_on], views[1][head_on])
+    assert np.abs(views[0] - views[1])[~head_on].max() > 0.01
+    with pytest.raises(DataError, match="scene <dict>: texture_filter = 'aniso': must be one of isotropic, anisotropic"):
+        scene_from_dict({"texture_filter": "aniso", "primitive": [wall]})
