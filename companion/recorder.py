@@ -140,16 +140,29 @@ def _software_version() -> dict:
 
 
 def git_commit(root: Path = Path(__file__).resolve().parent.parent) -> str | None:
-    """The checked-out commit of this code, read from .git directly (no subprocess; None on installs)."""
+    """The checked-out commit of this code, read from .git directly (no subprocess; None on installs).
+
+    ``.git`` is a folder in a plain clone and a file (``gitdir: PATH``) in a submodule or a
+    ``git worktree``; a worktree keeps its HEAD in its own folder and the branches in the common one."""
     try:
-        head = (root / ".git" / "HEAD").read_text().strip()
+        dot = root / ".git"
+        git_dir = dot
+        if dot.is_file():
+            text = dot.read_text().strip()
+            if not text.startswith("gitdir: "):
+                return None
+            git_dir = (root / text[8:]).resolve()               # an absolute PATH stays as it is
+        common = git_dir
+        if (git_dir / "commondir").is_file():
+            common = (git_dir / (git_dir / "commondir").read_text().strip()).resolve()
+        head = (git_dir / "HEAD").read_text().strip()
         if not head.startswith("ref: "):
             return head
         ref = head[5:]
-        ref_file = root / ".git" / ref
-        if ref_file.exists():
-            return ref_file.read_text().strip()
-        for line in (root / ".git" / "packed-refs").read_text().splitlines():
+        for folder in (git_dir, common):
+            if (folder / ref).is_file():
+                return (folder / ref).read_text().strip()
+        for line in (common / "packed-refs").read_text().splitlines():
             if line.endswith(" " + ref):
                 return line.split()[0]
     except OSError:

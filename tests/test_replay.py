@@ -313,3 +313,32 @@ def test_a_run_recorded_at_another_commit_says_so(recorded, tmp_path):
     assert any(w.startswith("recorded with commit 0123456789ab, replayed with " + git_commit()[:12])
                for w in result.warnings)
     assert result.outputs == result.recorded      # the same code underneath: the messages still agree
+
+
+def test_the_commit_is_found_in_a_submodule_and_a_worktree(tmp_path):
+    """A builder who vendors the companion as a git submodule, or checks it out with `git worktree`,
+    has a .git *file*; runs still record the commit (replay's "recorded at another commit" relies on it)."""
+    from companion.recorder import git_commit
+    store = tmp_path / "store"                        # a main repository's .git, with a worktree 'wt'
+    (store / "refs" / "heads").mkdir(parents=True)
+    (store / "refs" / "heads" / "main").write_text("1" * 40 + "\n")
+    (store / "packed-refs").write_text("# pack-refs with: peeled\n" + "2" * 40 + " refs/heads/feature\n")
+    wt = store / "worktrees" / "wt"
+    wt.mkdir(parents=True)
+    (wt / "commondir").write_text("../..\n")
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    (checkout / ".git").write_text(f"gitdir: {wt}\n")
+    (wt / "HEAD").write_text("ref: refs/heads/main\n")
+    assert git_commit(checkout) == "1" * 40           # a loose branch, in the common folder
+    (wt / "HEAD").write_text("ref: refs/heads/feature\n")
+    assert git_commit(checkout) == "2" * 40           # a packed one
+    sub = tmp_path / "parent" / "companion"           # a submodule: a relative gitdir, its HEAD detached
+    (tmp_path / "parent" / ".git" / "modules" / "companion").mkdir(parents=True)
+    (tmp_path / "parent" / ".git" / "modules" / "companion" / "HEAD").write_text("3" * 40 + "\n")
+    sub.mkdir()
+    (sub / ".git").write_text("gitdir: ../.git/modules/companion\n")
+    assert git_commit(sub) == "3" * 40
+    (sub / ".git").write_text("not a gitdir line\n")
+    assert git_commit(sub) is None
+    assert git_commit(tmp_path / "nowhere") is None
