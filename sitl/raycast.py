@@ -199,20 +199,13 @@ def surface_coords(prim, points: np.ndarray, dirs: np.ndarray, inv_norm: np.ndar
         rel = points - prim.point.astype(np.float32)
         return _dot(rel, prim.axis_u), _dot(rel, prim.axis_v), np.abs(_dot(dirs, prim.normal)) * inv_norm
     if isinstance(prim, Box):
-        rot = prim.rot.astype(np.float32)
-        pl = _mat(points - prim.center.astype(np.float32), rot)   # box frame
-        face = np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
+        pl, face = _box_face(prim, points)
         u = np.where(face == 0, pl[:, 1], pl[:, 0])
         v = np.where(face == 2, pl[:, 1] + 2 * prim.half[1], pl[:, 2])  # offset so faces differ
-        dl = _mat(dirs, rot)
+        dl = _mat(dirs, prim.rot.astype(np.float32))
         cos = np.abs(dl[np.arange(len(dl)), face]) * inv_norm
         return u, v, cos
-    rel_x = points[:, 0] - np.float32(prim.center[0])
-    rel_y = points[:, 1] - np.float32(prim.center[1])
-    r = np.hypot(rel_x, rel_y)
-    side = r > prim.radius * 0.999
-    cap_side = (np.abs(points[:, 2] - prim.z_top) < 1e-4) | (np.abs(points[:, 2] - prim.z_bottom) < 1e-4)
-    side &= ~cap_side
+    rel_x, rel_y, r, side = _cylinder_side(prim, points)
     u = np.where(side, np.arctan2(rel_y, rel_x) * prim.radius, rel_x)
     v = np.where(side, points[:, 2], rel_y)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -242,10 +235,11 @@ def shade(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, ids
         u, v, cos = surface_coords(prim, pts, d, 1.0 / nrm)
         # The pixel's footprint on the surface: ts * nrm * pixel_rad across, that over cos along
         # the ray's projection onto the surface.
-        footprint = (ts * nrm) * np.float32(pixel_rad) / np.maximum(cos, np.float32(0.1))
+        across = (ts * nrm) * np.float32(pixel_rad)
+        footprint = across / np.maximum(cos, np.float32(0.1))
         pattern = prim.texture.sample(u, v, footprint)
         if scene.texture_filter == "anisotropic" and prim.texture.kind != "flat":
-            _anisotropic(prim, pts, d, nrm, footprint, (ts * nrm) * np.float32(pixel_rad), pattern)
+            _anisotropic(prim, pts, d, nrm, footprint, across, pattern)
         out[sel] = np.clip(prim.reflectance * (1.0 + prim.texture.contrast * pattern), 0.0, 1.0)
     return out
 
@@ -286,17 +280,27 @@ def _surface_normal(prim, points: np.ndarray) -> np.ndarray:
     if isinstance(prim, Plane):
         return np.broadcast_to(prim.normal.astype(np.float32), points.shape)
     if isinstance(prim, Box):
-        rot = prim.rot.astype(np.float32)
-        pl = _mat(points - prim.center.astype(np.float32), rot)
-        face = np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
-        return rot.T[face]                                   # the box's axis of that face, in the world
-    rel = np.stack([points[:, 0] - np.float32(prim.center[0]), points[:, 1] - np.float32(prim.center[1]),
-                    np.zeros(len(points), np.float32)], axis=1)
-    r = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        _, face = _box_face(prim, points)
+        return prim.rot.astype(np.float32).T[face]            # the box's axis of that face, in the world
+    rel_x, rel_y, _, side = _cylinder_side(prim, points)
+    rel = np.stack([rel_x, rel_y, np.zeros_like(rel_x)], axis=1)
+    radial = rel / np.maximum(np.sqrt(np.einsum("ij,ij->i", rel, rel)), np.float32(1e-9))[:, None]
+    return np.where(side[:, None], radial, np.array([0.0, 0.0, 1.0], np.float32))
+
+
+def _box_face(prim, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points in the box's frame, and the face each lies on (the index of the box axis it faces)."""
+    pl = _mat(points - prim.center.astype(np.float32), prim.rot.astype(np.float32))
+    return pl, np.argmax(np.abs(pl) / prim.half.astype(np.float32), axis=1)
+
+
+def _cylinder_side(prim, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(x, y) from the axis, the radius there, and whether each point is on the side (not a cap)."""
+    rel_x = points[:, 0] - np.float32(prim.center[0])
+    rel_y = points[:, 1] - np.float32(prim.center[1])
+    r = np.hypot(rel_x, rel_y)
     cap = (np.abs(points[:, 2] - prim.z_top) < 1e-4) | (np.abs(points[:, 2] - prim.z_bottom) < 1e-4)
-    side = (r > prim.radius * 0.999) & ~cap
-    return np.where(side[:, None], rel / np.maximum(r, np.float32(1e-9))[:, None],
-                    np.array([0.0, 0.0, 1.0], np.float32))
+    return rel_x, rel_y, r, (r > prim.radius * 0.999) & ~cap
 
 
 def render(scene: Scene, intr: Intrinsics, world_from_cam: np.ndarray, cam_pos: np.ndarray
