@@ -20,6 +20,12 @@ PAIRS = SHARED_DATA / "zed_stereo_pairs"
 SCENES = ("Campus_CCW_Clear_Day_002", "Campus_CW_Snow_Dusk_024", "City_Rain_Day_013")
 
 
+def _vga_side_by_side() -> np.ndarray:
+    """A real ZED pair as one frame of the VGA side-by-side mode (1344x376), as a live camera gives it."""
+    frame = np.hstack([cv2.imread(str(PAIRS / SCENES[0] / n)) for n in ("left.png", "right.png")])
+    return cv2.resize(frame, (1344, 376), interpolation=cv2.INTER_AREA)
+
+
 def test_calibration_parses_the_hand_checked_values():
     hd = read_zed_calibration(CONF, "HD")
     assert (hd.left.fx, hd.left.fy, hd.left.cx, hd.left.cy) == (528.50, 528.30, 641.20, 361.40)
@@ -224,8 +230,7 @@ class DyingCamera:
 
 
 def test_unplugged_mid_stream_is_a_clear_error():
-    frame = np.hstack([cv2.imread(str(PAIRS / SCENES[0] / n)) for n in ("left.png", "right.png")])
-    frame = cv2.resize(frame, (1344, 376), interpolation=cv2.INTER_AREA)     # the VGA side-by-side mode
+    frame = _vga_side_by_side()
     clock = FakeClock()
     src = UvcSource(CameraConfig(source="uvc", calibration_file=str(CONF)), clock, sleep=clock.sleep,
                     capture=DyingCamera(frame, 2), live=True)
@@ -248,8 +253,7 @@ def test_a_search_range_short_of_min_depth_is_reported_at_open(caplog, num_dispa
     """At 640x360 the ZED 2's fx x baseline is about 31.5 px m: 64 disparities reach only 0.50 m, so
     anything between camera.min_depth_m (0.3 m) and 0.50 m has no true match. The source says so once,
     at open, with the keys to change; 112 disparities reach 0.28 m and it says nothing."""
-    frame = np.hstack([cv2.imread(str(PAIRS / SCENES[0] / n)) for n in ("left.png", "right.png")])
-    frame = cv2.resize(frame, (1344, 376), interpolation=cv2.INTER_AREA)
+    frame = _vga_side_by_side()
     clock = FakeClock()
     src = UvcSource(CameraConfig(source="uvc", calibration_file=str(CONF), num_disparities=num_disparities),
                     clock, sleep=clock.sleep, capture=DyingCamera(frame, 3), live=True)
@@ -271,8 +275,7 @@ def test_the_shipped_uvc_example_is_consistent_with_its_search_range(caplog):
     """docs/examples/uvc_lidarlite_pixhawk.toml keeps the default 64 disparities, so its
     camera.min_depth_m is what they reach (0.50 m) and the source has nothing to warn about."""
     example = load_config(Path(__file__).parents[1] / "docs" / "examples" / "uvc_lidarlite_pixhawk.toml")
-    frame = np.hstack([cv2.imread(str(PAIRS / SCENES[0] / n)) for n in ("left.png", "right.png")])
-    frame = cv2.resize(frame, (1344, 376), interpolation=cv2.INTER_AREA)
+    frame = _vga_side_by_side()
     clock = FakeClock()
     src = UvcSource(dataclasses.replace(example.camera, path="", calibration_file=str(CONF)), clock,
                     sleep=clock.sleep, capture=DyingCamera(frame, 3), live=True)
