@@ -12,8 +12,8 @@ Scene file (TOML; JSON with the same keys also works)::
 
     name = "room"
     background = 0.02                  # albedo of rays that hit nothing (night sky)
-    texture_filter = "isotropic"       # optional; "anisotropic" keeps the texture of surfaces seen at
-                                       # a grazing angle (docs/simulation.md, "Limits")
+    texture_filter = "anisotropic"     # optional, default "isotropic"; "anisotropic" keeps the texture of
+                                       # surfaces seen at a grazing angle (docs/simulation.md, "Sim v2")
     [[primitive]]
     kind = "plane"                     # plane | box | cylinder
     name = "floor"
@@ -55,8 +55,8 @@ from companion.errors import DataError
 SCENE_DIR = Path(__file__).resolve().parent / "scenes"
 TEX_PX = 256            # texture tile side, texels
 MIP_LEVELS = 6          # pre-blurred copies for distant surfaces (anti-aliasing)
-# isotropic: one lookup, filtered for the footprint's long axis (the built-in scenes, so far);
-# anisotropic: several along it, each filtered for its short axis (sitl/raycast.py)
+# isotropic: one lookup, filtered for the footprint's long axis (the default; the real-time loop);
+# anisotropic: several along it, each filtered for its short axis (sitl/raycast.py; the built-in scenes)
 TEXTURE_FILTERS = ("isotropic", "anisotropic")
 # periodic = false: the second copy's scale and rotation (incommensurate with the first)
 _GOLDEN = (1.0 + math.sqrt(5.0)) / 2.0
@@ -280,7 +280,7 @@ class Scene:
     primitives: list[Primitive]
     background: float = 0.02
     source: str = ""
-    texture_filter: str = "isotropic"      # or "anisotropic" (sitl/raycast.py, docs/simulation.md "Limits")
+    texture_filter: str = "isotropic"      # or "anisotropic" (sitl/raycast.py, docs/simulation.md "Sim v2")
 
     def index(self, name: str) -> int:
         for i, p in enumerate(self.primitives):

@@ -58,10 +58,15 @@ class SimWorld:
                  camera_mount: Mount | None = None, lidar_mount: Mount | None = None,
                  lidar_orientation: str = "down", lidar_faults: LidarFaults | None = None, seed: int = 0,
                  motion: Callable[[float], VehicleState] | None = None, pose: TelemetryPose | None = None,
-                 depth_fn=None):
+                 depth_fn=None, texture_filter: str | None = "isotropic"):
         self.scene = get_scene(scene) if isinstance(scene, str) else scene
         self.lux = float(lux)
-        self.camera = StereoCamera(self.scene, resolution, camera_mount or Mount(x_m=0.1), depth_fn=depth_fn)
+        # This world renders in real time. With the anisotropic filter 2 cores draw a frame in
+        # 0.35-0.5 s, near the autopilots' 500 ms timeout, so by default the camera takes one texture
+        # lookup a pixel whatever the scene says; None keeps the scene's filter. The scenarios (simulated
+        # time) and the datasets of eval / train render the scene's own (docs/simulation.md, "Sim v2").
+        seen = self.scene if texture_filter is None else dataclasses.replace(self.scene, texture_filter=texture_filter)
+        self.camera = StereoCamera(seen, resolution, camera_mount or Mount(x_m=0.1), depth_fn=depth_fn)
         self.lidar = LidarLite(self.scene, lidar_mount or Mount(z_m=0.05), lidar_orientation,
                                lidar_faults or LidarFaults(), seed + 1)
         self.motion = motion or patrol_motion(self.scene.name)
