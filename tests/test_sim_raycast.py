@@ -175,6 +175,27 @@ def test_outdoor_scenes_are_where_their_files_say(name, ahead_m):
                 assert np.nanmin(d[:int(k.cy) - 5]) > 1.0   # above the horizon: no primitive within 1 m
 
 
+def test_sim_views_do_not_depend_on_how_the_scene_is_rendered(monkeypatch):
+    """The poses and light of `companion eval` / `train`'s views come from the seed alone: rendered
+    darker (the sensor's Poisson draws then take other values), the same seed shows the same views."""
+    import dataclasses
+    import sitl.scene
+    from companion.enhance.simdata import sim_samples
+    intr = Intrinsics(40.0, 40.0, 79.5, 44.5, 160, 90, 0.12)
+    first = sim_samples("room", 3, (1.0, 30.0), 5, intr)
+    plain = sitl.scene.get_scene
+
+    def darker(name):
+        s = plain(name)
+        return dataclasses.replace(s, primitives=[dataclasses.replace(p, reflectance=p.reflectance * 0.5)
+                                                  for p in s.primitives])
+    monkeypatch.setattr(sitl.scene, "get_scene", darker)
+    second = sim_samples("room", 3, (1.0, 30.0), 5, intr)
+    for a, b in zip(first, second):
+        assert np.array_equal(a.gt_depth_m, b.gt_depth_m, equal_nan=True)
+        assert not np.array_equal(a.frame.left_grey, b.frame.left_grey)
+
+
 def test_periodic_false_textures_do_not_repeat_and_bad_values_name_the_key():
     u, v = np.meshgrid(np.linspace(0.0, 3.0, 200, dtype=np.float32), np.linspace(0.0, 2.0, 100, dtype=np.float32))
     fp = np.full(u.shape, 0.004, np.float32)

@@ -72,12 +72,15 @@ def sim_samples(scene_name: str, count: int, lux_range: tuple[float, float], see
     from sitl.scene import get_scene
     scene = get_scene(scene_name)
     (x0, x1), (y0, y1), (a0, a1), (h0, h1) = POSES[scene_name]
-    rng = np.random.default_rng(seed)
+    # Views and sensor noise from separate streams: the Poisson draws take a number of values that
+    # depends on the image, so with one stream a change of the renderer moved every later pose.
+    views = np.random.default_rng(seed)
+    noise = np.random.default_rng([seed, 1])
     out = []
     for i in range(count):
-        x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
-        yaw, h = math.radians(rng.uniform(a0, a1)), rng.uniform(h0, h1)
-        lux = float(math.exp(rng.uniform(math.log(lux_range[0]), math.log(lux_range[1]))))
+        x, y = views.uniform(x0, x1), views.uniform(y0, y1)
+        yaw, h = math.radians(views.uniform(a0, a1)), views.uniform(h0, h1)
+        lux = float(math.exp(views.uniform(math.log(lux_range[0]), math.log(lux_range[1]))))
         depth, la, ra = render_pair(scene, x, y, yaw, h, intr)
-        out.append(exposed_sample(depth, la, ra, lux, rng, intr, f"{scene_name}-{seed}-{i}", seq=i))
+        out.append(exposed_sample(depth, la, ra, lux, noise, intr, f"{scene_name}-{seed}-{i}", seq=i))
     return out
