@@ -336,9 +336,23 @@ def train(args: argparse.Namespace, log=print) -> dict:
         if calib is not None:
             manifest["models"][args.model]["band_rules"] = calib["band_rules"]
         write_manifest(out.parent, manifest)
-        (out.parent / f"{args.model}.md").write_text(model_card(summary, args))
+        card = out.parent / f"{args.model}.md"
+        card.write_text(model_card(summary, args) + _hand_notes(card))
     log(f"wrote {out} (sha256 {sha})")
     return summary
+
+
+NOTES_HEADING = "## Notes"
+
+
+def _hand_notes(card: Path) -> str:
+    """The card's hand-written ``## Notes`` section (to its end), kept when a retrain rewrites the card."""
+    try:
+        text = card.read_text(encoding="utf-8")
+    except OSError:
+        return ""
+    at = text.find("\n" + NOTES_HEADING + "\n")
+    return "\n" + text[at + 1:].rstrip("\n") + "\n" if at >= 0 else ""
 
 
 def model_card(summary: dict, args) -> str:

@@ -92,3 +92,13 @@ def test_a_missing_checkpoint_is_refused_before_any_data_is_read(tmp_path):
     # --data names a folder that does not exist: were it read first, the error would name the data.
     with pytest.raises(ModelError, match=r"checkpoint '.*nothere\.ckpt' does not exist"):
         train(_args(tmp_path / "no-data", tmp_path / "ours.pt", resume=tmp_path / "nothere.ckpt"), log=lambda s: None)
+
+
+def test_a_retrain_keeps_the_cards_hand_written_notes(small_root, tmp_path):
+    out = tmp_path / "ours.pt"
+    card = tmp_path / "ours.md"
+    card.write_text("# Model card: `ours`\n\n- file: old, sha256 `stale`\n\n## Notes\n- trained on sim v2.\n- kept.\n")
+    a = train(_args(small_root, out, epochs=1), log=lambda s: None)
+    text = card.read_text()
+    assert a["sha256"] in text and "`stale`" not in text          # the generated part is new
+    assert text.endswith("\n## Notes\n- trained on sim v2.\n- kept.\n") and text.count("## Notes") == 1
