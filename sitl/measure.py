@@ -104,11 +104,18 @@ def _exponent(rows: list[dict]) -> float | None:
     return round(float(np.polyfit(xs, ys, 1)[0]), 2)
 
 
-def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3.0, repeats: int = 20) -> dict:
+def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3.0, repeats: int = 20,
+                texture_filter: str | None = None) -> dict:
+    """Render + sensor + SGBM per frame; ``texture_filter`` None = the scene's own (the scenarios and
+    datasets), "isotropic" = what plain `companion sitl` renders in real time (sitl/sources.py)."""
+    import dataclasses
     from .camera import StereoCamera
     from .scene import get_scene
     from .vehicle import VehicleState
-    cam = StereoCamera(get_scene(scene), resolution)
+    seen = get_scene(scene)
+    if texture_filter is not None:
+        seen = dataclasses.replace(seen, texture_filter=texture_filter)
+    cam = StereoCamera(seen, resolution)
     rng = np.random.default_rng(0)
     st = VehicleState(0.0, (0.5, 0.0, -1.2))
     cam.capture(st, 0.0, lux, rng)                          # warm caches
@@ -130,7 +137,8 @@ def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3
     out["cpu_ms_per_frame"] = round(cpu_ms, 1)
     out["total_ms_iqr"] = [round(float(np.percentile(parts["total_ms"], q)), 1) for q in (25, 75)]
     out["fps"] = round(1000.0 / out["total_ms"], 2)
-    out.update({"resolution": resolution, "scene": scene, "lux": lux, "repeats": repeats})
+    out.update({"resolution": resolution, "scene": scene, "texture_filter": seen.texture_filter, "lux": lux,
+                "repeats": repeats})
     try:
         out["load_average_1min"] = round(float(open("/proc/loadavg").read().split()[0]), 2)
     except OSError:
@@ -426,6 +434,7 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {}
     if a.what in ("fps", "all"):
         res["fps"] = measure_fps()
+        res["fps_realtime"] = measure_fps(texture_filter="isotropic")
     if a.what in ("zed", "all"):
         res["zed"] = measure_zed()
     if a.what in ("wall", "all"):

@@ -61,10 +61,11 @@ class SimWorld:
                  depth_fn=None, texture_filter: str | None = "isotropic"):
         self.scene = get_scene(scene) if isinstance(scene, str) else scene
         self.lux = float(lux)
-        # This world renders in real time. With the anisotropic filter 2 cores draw a frame in
-        # 0.35-0.5 s, near the autopilots' 500 ms timeout, so by default the camera takes one texture
-        # lookup a pixel whatever the scene says; None keeps the scene's filter. The scenarios (simulated
-        # time) and the datasets of eval / train render the scene's own (docs/simulation.md, "Sim v2").
+        # This world renders in real time. With the anisotropic filter 2 cores fall behind the 4 Hz
+        # camera indoors (15 s of `companion sitl --world corridor`: 34 frames and 4 stale messages,
+        # against 58 and none), so by default the camera takes one texture lookup a pixel whatever the
+        # scene says; None keeps the scene's filter. The scenarios (simulated time) and the datasets of
+        # eval / train render the scene's own (docs/simulation.md, "Sim v2").
         seen = self.scene if texture_filter is None else dataclasses.replace(self.scene, texture_filter=texture_filter)
         self.camera = StereoCamera(seen, resolution, camera_mount or Mount(x_m=0.1), depth_fn=depth_fn)
         self.lidar = LidarLite(self.scene, lidar_mount or Mount(z_m=0.05), lidar_orientation,
