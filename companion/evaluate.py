@@ -786,8 +786,8 @@ def results_markdown(args, sections, cmd: str = "") -> str:
            "trained or tuned on)") if any(not sp.startswith("sim:") for sp, _r in sections) else None,
            "- simulated: ZED-like 640x360 views of the built-in scenes (since sim v2, 2026-12-18, rendered with "
            "the anisotropic texture filter and non-periodic textures, docs/simulation.md), poses and light drawn "
-           "from seeds disjoint from training's, apart from the sensor noise; `yard` and `park` were never trained on (`park` is for validation only, never in "
-           "docs/results.md), `room`/`corridor` were (at other poses); the camera level and known to be, as "
+           "from seeds disjoint from training's, apart from the sensor noise; `yard` and `park` were never "
+           "trained on (`park` is for validation only, never in docs/results.md), `room`/`corridor` were (at other poses); the camera level and known to be, as "
            "the daemon knows it from ATTITUDE (`DepthFrame.down`: `consensus` fills the holes on the ground "
            "from its plane, `enhancer.ground`; the Middlebury scenes have no attitude and no ground fills)",
            "- AbsRel / coverage per TRUE-depth band; coverage = share of ground-truth pixels with a finite "
