@@ -107,7 +107,7 @@ def _exponent(rows: list[dict]) -> float | None:
 def measure_fps(resolution: str = "640x360", scene: str = "room", lux: float = 3.0, repeats: int = 20,
                 texture_filter: str | None = None) -> dict:
     """Render + sensor + SGBM per frame; ``texture_filter`` None = the scene's own (the scenarios and
-    datasets), "isotropic" = what plain `companion sitl` renders in real time (sitl/sources.py)."""
+    datasets), or the one given (sitl.sources.REALTIME_TEXTURE_FILTER: what plain `companion sitl` renders)."""
     import dataclasses
     from .camera import StereoCamera
     from .scene import get_scene
@@ -434,7 +434,8 @@ def main(argv: list[str] | None = None) -> int:
     res: dict = {}
     if a.what in ("fps", "all"):
         res["fps"] = measure_fps()
-        res["fps_realtime"] = measure_fps(texture_filter="isotropic")
+        from .sources import REALTIME_TEXTURE_FILTER
+        res["fps_realtime"] = measure_fps(texture_filter=REALTIME_TEXTURE_FILTER)
     if a.what in ("zed", "all"):
         res["zed"] = measure_zed()
     if a.what in ("wall", "all"):

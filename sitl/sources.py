@@ -51,6 +51,10 @@ def patrol_motion(scene_name: str, period_s: float = 30.0) -> Callable[[float], 
     return motion
 
 
+# What the real-time world renders whatever the scene says (SimWorld below; sitl.measure fps times it).
+REALTIME_TEXTURE_FILTER = "isotropic"
+
+
 class SimWorld:
     """A scene, a vehicle pose over time, a stereo camera and a LIDAR-Lite, shared by the sources."""
 
@@ -58,7 +62,7 @@ class SimWorld:
                  camera_mount: Mount | None = None, lidar_mount: Mount | None = None,
                  lidar_orientation: str = "down", lidar_faults: LidarFaults | None = None, seed: int = 0,
                  motion: Callable[[float], VehicleState] | None = None, pose: TelemetryPose | None = None,
-                 depth_fn=None, texture_filter: str | None = "isotropic"):
+                 depth_fn=None, texture_filter: str | None = REALTIME_TEXTURE_FILTER):
         self.scene = get_scene(scene) if isinstance(scene, str) else scene
         self.lux = float(lux)
         # This world renders in real time. With the anisotropic filter 2 cores fall behind the 4 Hz
