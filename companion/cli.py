@@ -1,6 +1,6 @@
 """The ``companion`` command: a thin shell of subcommands.
 
-Each subcommand lives in its own module exposing ``configure_parser(parser)``
+Each subcommand lives in its own module of ``companion.commands``, exposing ``configure_parser(parser)``
 and ``run(args) -> int``; modules are imported only when their command runs,
 so ``companion --help`` stays fast and a missing optional library only
 affects the command that needs it. User errors (``CompanionError``) become
@@ -18,17 +18,17 @@ from .errors import CompanionError
 
 # name -> (module, one-line help). Add a line here to add a command.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("companion.daemon", "the onboard daemon: camera + laser -> MAVLink to the autopilot"),
-    "sitl": ("companion.sitl_cmd", "run the companion against a simulated world and a fake autopilot"),
-    "config": ("companion.config_cmd", "print the default configuration or the config reference"),
-    "inspect": ("companion.logview", "summarise a run folder or any .tlog: tables, --plots, --json"),
-    "replay": ("companion.replay", "re-run the pipeline on a recorded run and compare its messages"),
-    "train": ("companion.train", "train a depth enhancer and ship its weights with a model card"),
-    "eval": ("companion.evaluate", "score depth enhancers against ground truth (Middlebury or simulated)"),
-    "bench": ("companion.bench", "measure the per-frame path: frames/s, latency, stages, memory, model speed-up"),
-    "export": ("companion.export", "export a learned enhancer to ONNX and check it gives the same depth"),
-    "dataset": ("sitl.dataset", "generate simulated low-light / ground-truth training pairs (.npz)"),
-    "data": ("companion.data_cmd", "fetch the public real data sets (Middlebury, ZED samples) and list where they are"),
+    "run": ("companion.commands.run", "the onboard daemon: camera + laser -> MAVLink to the autopilot"),
+    "sitl": ("companion.commands.sitl", "run the companion against a simulated world and a fake autopilot"),
+    "config": ("companion.commands.config", "print the default configuration or the config reference"),
+    "inspect": ("companion.commands.inspect", "summarise a run folder or any .tlog: tables, --plots, --json"),
+    "replay": ("companion.commands.replay", "re-run the pipeline on a recorded run and compare its messages"),
+    "train": ("companion.commands.train", "train a depth enhancer and ship its weights with a model card"),
+    "eval": ("companion.commands.eval", "score depth enhancers against ground truth (Middlebury or simulated)"),
+    "bench": ("companion.commands.bench", "measure the per-frame path: frames/s, latency, stages, memory, model speed-up"),
+    "export": ("companion.commands.export", "export a learned enhancer to ONNX and check it gives the same depth"),
+    "dataset": ("companion.commands.dataset", "generate simulated low-light / ground-truth training pairs (.npz)"),
+    "data": ("companion.commands.data", "fetch the public real data sets (Middlebury, ZED samples) and list where they are"),
 }
 # Optional libraries a command may need, and the extra that installs each (pyproject.toml). A plain
 # `pip install companion` (the daemon, e.g. on the Jetson's own Python) has none of them.

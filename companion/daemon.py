@@ -15,7 +15,6 @@ other threads and the frame path only ever holds the newest frame.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import signal
 import threading
@@ -25,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import geometry
-from .config import Config, load_config, parse_override
+from .config import Config
 from .errors import SourceError
 from .frame import Attitude, DepthFrame, RangeSample
 from .pipeline import Pipeline
@@ -381,31 +380,6 @@ def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: st
     return Daemon(cfg, pipeline, link, depth, rng, recorder, clock)
 
 
-def add_common_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="FILE", help="TOML configuration file (see docs/config.md)")
-    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
-                   help="override one configuration key (repeatable)")
-    p.add_argument("--mavlink", metavar="URL", help="override link.url: /dev/ttyTHS0,921600, "
-                   "udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT")
-    p.add_argument("--enhancer", metavar="NAME", help="override enhancer.name")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--no-log", action="store_true", help="do not record this run")
-
-
-def config_from_args(args, base: dict | None = None) -> Config:
-    overrides = dict(base or {})
-    for text in args.set:
-        key, value = parse_override(text)
-        overrides[key] = value
-    if getattr(args, "mavlink", None):
-        overrides["link.url"] = args.mavlink
-    if getattr(args, "enhancer", None):
-        overrides["enhancer.name"] = args.enhancer
-    if getattr(args, "no_log", False):
-        overrides["log.enabled"] = False
-    return load_config(getattr(args, "config", None), overrides)
-
-
 def status_line(d: Daemon) -> None:
     s = d.stats
     link = d.link.status()
@@ -424,28 +398,3 @@ def open_recorder(cfg: Config, argv, mode: str, clock=time.monotonic):
         return None
     from .recorder import RunRecorder
     return RunRecorder.create(cfg.log.dir, cfg, argv, clock=clock, mode=mode)
-
-
-def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.description = ("The onboard daemon. Reads the camera and the laser named in the configuration and "
-                     "talks MAVLink 2 to the autopilot (default /dev/ttyTHS0,921600). Stops on SIGINT or "
-                     "SIGTERM, flushing its run log.")
-    add_common_arguments(p)
-    p.add_argument("--quiet", action="store_true", help="no live status line")
-
-
-def run(args) -> int:
-    import sys
-    cfg = config_from_args(args)
-    recorder = open_recorder(cfg, sys.argv, "run")
-    daemon = build(cfg, recorder=recorder)
-    import os
-    daemon.notifier = SystemdNotifier(os.environ.get("NOTIFY_SOCKET"))
-    if not args.quiet:
-        daemon.status_line = status_line
-    signal.signal(signal.SIGTERM, daemon.request_stop)
-    daemon.run(args.duration)
-    print()
-    for k, v in daemon.summary().items():
-        print(f"{k:24s} {v}")
-    return 0

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from companion import bench, cli
+from companion import cli
+from companion.commands import bench
 from companion.errors import ConfigError
 from sitl.dataset import MIDDLEBURY_TEST, MIDDLEBURY_TRAIN
 from tests.conftest import need_set

@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from companion import cli, export
+from companion import cli
+from companion.commands import export
 from companion.errors import ConfigError
 from companion.enhance.models import PaperDepth
 

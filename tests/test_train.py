@@ -13,7 +13,7 @@ import torch
 from companion.enhance.models import ARCHITECTURES
 from companion.enhance.weights import read_manifest, sha256_file
 from companion.errors import DataError, ModelError
-from companion.train import build_data, configure_parser, loss_fn, random_batch, train
+from companion.commands.train import build_data, configure_parser, loss_fn, random_batch, train
 from tests.conftest import need_set
 
 

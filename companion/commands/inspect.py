@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import LogError
-from .recorder import (EVENTS_NAME, PIPELINE_NAME, TLOG_NAME, is_run_dir, packet_length, read_jsonl,
+from ..errors import LogError
+from ..recorder import (EVENTS_NAME, PIPELINE_NAME, TLOG_NAME, is_run_dir, packet_length, read_jsonl,
                        read_run_info)
 
 UINT16_MAX = 65535

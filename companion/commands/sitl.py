@@ -23,8 +23,9 @@ import socket
 import sys
 from pathlib import Path
 
-from .daemon import add_common_arguments, build, config_from_args, open_recorder, status_line
-from .errors import ConfigError
+from ..daemon import build, open_recorder, status_line
+from ..errors import ConfigError
+from .common import add_common_arguments, config_from_args
 
 
 def _free_udp_port() -> int:
@@ -61,7 +62,7 @@ def _enhancer_label(cfg) -> str:
     """The enhancer's name as users should read it: 'default' resolved to what it stands for."""
     if cfg.enhancer.name != "default":
         return cfg.enhancer.name
-    from .enhance import default_name
+    from ..enhance import default_name
     return default_name(cfg.enhancer)
 
 

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import data_spec_hint, resolve_data_spec
-from .errors import ConfigError, DataError, ModelError
+from ..datasets import data_spec_hint, resolve_data_spec
+from ..errors import ConfigError, DataError, ModelError
 
 
 @dataclass
@@ -45,10 +45,10 @@ class TrainData:
 
 def _samples_from_spec(spec: str, seed: int, per_scene: int, lux: tuple[float, float], log) -> list[list]:
     """Groups of samples (one group per scene, for a by-scene split) from one --data value."""
-    from .enhance.data import (MIDDLEBURY_TEST, is_sim_dataset, load_scene, load_sim_samples,
+    from ..enhance.data import (MIDDLEBURY_TEST, is_sim_dataset, load_scene, load_sim_samples,
                                lowlight_sample, scene_folders)
     if spec.startswith("sim:"):
-        from .enhance.simdata import POSES, sim_samples
+        from ..enhance.simdata import POSES, sim_samples
         groups = []
         for k, name in enumerate(n for n in spec[4:].split(",") if n):
             if name not in POSES:
@@ -123,7 +123,7 @@ def loss_fn(arch: str, model, depth, left, right, gt):
     """The training loss on one batch (tensors (B,1,h,w)); truth NaN pixels are ignored."""
     import torch
     import torch.nn.functional as F
-    from .enhance.models import INV_REF_M, paper_normalise, to_inputs
+    from ..enhance.models import INV_REF_M, paper_normalise, to_inputs
     valid_gt = torch.isfinite(gt) & (gt > 0)
     inputs = to_inputs(arch, depth, left, right)
     out = model(*inputs)
@@ -133,7 +133,7 @@ def loss_fn(arch: str, model, depth, left, right, gt):
         # receptive field measured enough for to_depth to keep the pixel. A 3x3-conv network cannot
         # fill a hole wider than its view; scored on every truth pixel (95 % holes at 3 lux) it
         # learns to predict the scene's mean depth everywhere (validation AbsRel 2.9).
-        from .enhance.models import to_depth
+        from ..enhance.models import to_depth
         _depth, conf = to_depth(arch, out, inputs)
         used = valid_gt & (conf >= 0.5)
         target = paper_normalise(torch.where(valid_gt, gt, torch.full_like(gt, float("nan"))))
@@ -151,7 +151,7 @@ def loss_fn(arch: str, model, depth, left, right, gt):
 def validate(arch: str, model, data: TrainData, device, conf_min: float = 0.5) -> dict:
     """AbsRel and coverage on full validation images, after the confidence threshold."""
     import torch
-    from .enhance.models import to_depth, to_inputs
+    from ..enhance.models import to_depth, to_inputs
     model.eval()
     err_sum, n_both, n_gt, n_raw = 0.0, 0, 0, 0
     raw_err = 0.0
@@ -189,8 +189,8 @@ def calibrate_bands(arch: str, model, data: TrainData, device, log=print) -> dic
     Returns {"band_rules": {band: threshold | "raw"}, "table": {band: {candidate: metrics}}}.
     """
     import torch
-    from .enhance.models import BAND_EDGES_M, to_depth, to_inputs
-    from .evaluate import BANDS, BandSums
+    from ..enhance.models import BAND_EDGES_M, to_depth, to_inputs
+    from .eval import BANDS, BandSums
     cands = ("raw", *THRESHOLDS)
     sums = {b: {c: BandSums() for c in cands} for b in BANDS}
     model.eval()
@@ -257,9 +257,9 @@ def train(args: argparse.Namespace, log=print) -> dict:
     """The whole run; returns the summary written into the model card."""
     import torch
     from tqdm import tqdm
-    from .enhance import pick_device
-    from .enhance.models import ARCHITECTURES
-    from .enhance.weights import read_manifest, save_weights, shipped_dir, write_manifest
+    from ..enhance import pick_device
+    from ..enhance.models import ARCHITECTURES
+    from ..enhance.weights import read_manifest, save_weights, shipped_dir, write_manifest
     torch.set_num_threads(args.threads)
     torch.use_deterministic_algorithms(True, warn_only=True)
     device = pick_device(args.device)
@@ -382,7 +382,7 @@ def model_card(summary: dict, args) -> str:
                      f"{h['raw_absrel']:.4f} | {h['raw_coverage']:.3f} |")
     calib = summary.get("calibration")
     if calib:
-        from .evaluate import BANDS
+        from .eval import BANDS
         lines += ["", "## Output rules per distance band, calibrated on the validation images", "",
                   "Per band (by output depth): a confidence threshold, or `raw` = the measurements unchanged. "
                   "A threshold is used only where, on validation, it had AbsRel <= raw and coverage >= raw "
@@ -402,7 +402,7 @@ def model_card(summary: dict, args) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .enhance.torch_opt import require_torch
+    from ..enhance.torch_opt import require_torch
     require_torch("train")   # before minutes of data generation, not after
     train(args)
     return 0

@@ -34,9 +34,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import Config, config_from_dict
-from .errors import ConfigError, LogError
-from .recorder import (FRAMES_DIR, PIPELINE_NAME, dumps, git_commit, load_frame_arrays, model_identity, read_jsonl,
+from ..config import Config, config_from_dict
+from ..errors import ConfigError, LogError
+from ..recorder import (FRAMES_DIR, PIPELINE_NAME, dumps, git_commit, load_frame_arrays, model_identity, read_jsonl,
                        read_run_info, rebuild_attitude, rebuild_frame, rebuild_range)
 
 REFERENCE_NAME = "reference.json"
@@ -45,7 +45,7 @@ KINDS = ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR")
 
 def make_pipeline(cfg: Config):
     """The pipeline the daemon builds for ``cfg`` (enhancer + fusion + core), without any I/O."""
-    from .daemon import make_pipeline as daemon_make_pipeline   # one recipe, so the two never drift
+    from ..daemon import make_pipeline as daemon_make_pipeline   # one recipe, so the two never drift
     return daemon_make_pipeline(cfg)
 
 
@@ -255,8 +255,8 @@ def replay_run(run_dir: str | Path, pipeline_factory: Callable[[Config], Any] = 
     pipeline = pipeline_factory(cfg)
     recorder = encoder = None
     if record_to is not None:
-        from .config import replace
-        from .recorder import RunRecorder
+        from ..config import replace
+        from ..recorder import RunRecorder
         first_now = next((r["now_s"] for r in records if isinstance(r.get("now_s"), (int, float))), 0.0)
         # The replay's clock starts at the recorded run's first call, so its run.json maps the
         # recorded companion times to wall time consistently.
@@ -360,7 +360,7 @@ def read_reference(run_dir: Path) -> dict | None:
 
 
 def write_reference(result: ReplayResult, ignore: list[str], tolerance: dict[str, float]) -> Path:
-    from . import __version__
+    from .. import __version__
     ref = {"format": "companion-reference/1",
            "blessed_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
            "version": __version__, "model": result.model, "start_frame": result.start_frame,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .config import load_config, markdown_reference, to_toml
+from ..config import load_config, markdown_reference, to_toml
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:

@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import find_set
-from .errors import ConfigError, DataError, ModelError
+from ..datasets import find_set
+from ..errors import ConfigError, DataError, ModelError
 
 RESOLUTIONS = {"640x360": (640, 360), "vga": (640, 480), "hd720": (1280, 720)}
 PARTS = ("full", "model", "geometry", "uvc", "fusion")
@@ -47,8 +47,8 @@ def environment() -> dict:
     """What the numbers were measured on: CPU, cores, threads, load, versions, git commit."""
     import cv2
     import torch
-    from .enhance.fast import cpu_has_bf16, cpu_info
-    from .realtime import allocator_state
+    from ..enhance.fast import cpu_has_bf16, cpu_info
+    from ..realtime import allocator_state
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
@@ -111,7 +111,7 @@ def stats_ms(values) -> dict:
 # --- simulated frames ----------------------------------------------------------------------------
 def bench_intrinsics(width: int, height: int):
     from sitl.simple_world import ZED_640x360
-    from .frame import Intrinsics
+    from ..frame import Intrinsics
     k = ZED_640x360
     s = width / 640.0
     return Intrinsics(fx=k.fx * s, fy=k.fy * s, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width,
@@ -121,7 +121,7 @@ def bench_intrinsics(width: int, height: int):
 def prerender(width: int, height: int, n: int = 32, fps: float = 100.0):
     """``n`` simple-world depth frames (float32 HxW metres) and one textured grey pair (uint8)."""
     from sitl.simple_world import SimpleWorld
-    from .enhance.fast import check_frame
+    from ..enhance.fast import check_frame
     world = SimpleWorld(bench_intrinsics(width, height))
     depths = [world.camera_depth_m(i / fps, i) for i in range(n)]
     _, left, right = check_frame(height, width)
@@ -139,7 +139,7 @@ class PrerenderedSource:
 
     def __init__(self, intrinsics, depths, left=None, right=None, fps: float = 100.0, clock=time.monotonic,
                  mount=None, sleep=time.sleep):
-        from .frame import Mount
+        from ..frame import Mount
         self.intrinsics, self.depths, self.left, self.right = intrinsics, depths, left, right
         self.period_s, self.clock, self.sleep = 1.0 / fps, clock, sleep
         self.mount = mount or Mount(x_m=0.1)
@@ -150,7 +150,7 @@ class PrerenderedSource:
         self._next_s = self.clock()
 
     def read(self, timeout_s: float):
-        from .frame import DepthFrame
+        from ..frame import DepthFrame
         wait = self._next_s - self.clock()
         if wait > timeout_s:
             self.sleep(timeout_s)
@@ -180,8 +180,8 @@ def _free_port() -> int:
 def resolve_enhancer(name: str, weights_dir: str) -> tuple[str, str | None]:
     """(enhancer name to run, note). 'default' resolves through the model manifest; when no model is
     shipped yet the bench says so and runs 'none' instead of failing."""
-    from .config import EnhancerConfig
-    from .enhance import default_name
+    from ..config import EnhancerConfig
+    from ..enhance import default_name
     if name != "default":
         return name, None
     try:
@@ -220,11 +220,11 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     ``hover`` the fake reports a position at 0 m/s (LOCAL_POSITION_NED), so the vehicle is known still
     and ``consensus`` runs its hover stage on every frame."""
     from sitl.fake_autopilot import FakeAutopilot, sine_pitch
-    from .config import load_config
-    from . import geometry
-    from .daemon import Daemon, make_pipeline
-    from .link import MavlinkLink
-    from .sources import open_range_source
+    from ..config import load_config
+    from .. import geometry
+    from ..daemon import Daemon, make_pipeline
+    from ..link import MavlinkLink
+    from ..sources import open_range_source
 
     port = _free_port()
     over = {"camera.source": "sim", "camera.resolution": "640x360", "rangefinder.source": "sim",
@@ -366,7 +366,7 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
 def _tables_ahead() -> dict:
     """Where the geometry builds its tables ahead, with the worker's resident size when it is a process
     (not in the daemon's RSS above)."""
-    from . import geometry
+    from .. import geometry
     state = geometry.ahead_state()
     return {**state, "rss_mb": rss_mb(state["pid"]) if state["pid"] is not None else None}
 
@@ -376,10 +376,10 @@ def load_paper_depth(weights_dir: str):
     """(model, weights note): the shipped paper-depth weights, or seeded untrained ones when none ship."""
     import torch
     from torch import nn
-    from .config import EnhancerConfig
-    from .enhance import weights_folder
-    from .enhance.models import PaperDepth
-    from .enhance.weights import load_weights, read_manifest
+    from ..config import EnhancerConfig
+    from ..enhance import weights_folder
+    from ..enhance.models import PaperDepth
+    from ..enhance.weights import load_weights, read_manifest
     model = PaperDepth()
     folder = weights_folder(EnhancerConfig(weights_dir=weights_dir))
     try:
@@ -452,7 +452,7 @@ def roofline(model, height: int, width: int, eager_ms: float, fast_ms: float) ->
 def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) -> dict:
     """Eager fp32 vs the chosen fast backend for paper-depth, alternating calls in this process."""
     import torch
-    from .enhance import fast
+    from ..enhance import fast
     model, note = load_paper_depth(weights_dir)
     device = torch.device("cpu")
     t = time.perf_counter()
@@ -487,9 +487,9 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
         cf.append((c2 - c1) * 1e3)
     se, sf = stats_ms(te), stats_ms(tf)
     # The whole enhance() call (inputs, model, confidence, threshold) both ways, for the record.
-    from .config import EnhancerConfig
-    from .enhance import LearnedEnhancer
-    from .frame import DepthFrame, Mount
+    from ..config import EnhancerConfig
+    from ..enhance import LearnedEnhancer
+    from ..frame import DepthFrame, Mount
     cfg_e = EnhancerConfig(device="cpu", backend="eager")
     enh_e = LearnedEnhancer("paper-depth", cfg_e, model=model)
     enh_f = LearnedEnhancer("paper-depth", EnhancerConfig(device="cpu", backend=chosen.name), model=model)
@@ -514,9 +514,9 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
 
 # --- part 3: geometry ----------------------------------------------------------------------------
 def bench_geometry(width: int, height: int, repeats: int = 200) -> dict:
-    from .config import ObstacleConfig
-    from .frame import Mount
-    from . import geometry
+    from ..config import ObstacleConfig
+    from ..frame import Mount
+    from .. import geometry
     intr, depths, _, _ = prerender(width, height, n=4)
     cfg = ObstacleConfig()
     mount = Mount(x_m=0.1)
@@ -582,8 +582,8 @@ def middlebury_640x360(root: Path, scenes=None):
 def uvc_params(**override):
     """MatcherParams exactly as UvcSource builds them from the default camera config."""
     import dataclasses
-    from .config import CameraConfig
-    from .sources.uvc import matcher_params
+    from ..config import CameraConfig
+    from ..sources.uvc import matcher_params
     cam = dataclasses.replace(CameraConfig(), **override)
     return cam, matcher_params(cam)
 
@@ -602,7 +602,7 @@ def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("subpix
                                                          ("bm", {"stereo_matcher": "bm"}),
                                                          ("match_scale=2", {"match_scale": 2}))) -> dict:
     import cv2
-    from .stereo import StereoMatcher
+    from ..stereo import StereoMatcher
     scenes = list(middlebury_640x360(root))
     if not scenes:
         return {"error": f"no Middlebury TRAIN scenes under '{root}' (--middlebury DIR)"}
@@ -667,7 +667,7 @@ def _await_table_process(shape: tuple[int, int], timeout_s: float = 10.0) -> Non
     """Start the geometry's table process for ``shape`` (as make_pipeline does) and wait up to
     ``timeout_s`` for it: in flight it has been running since start-up, so its own start (0.3 s of a
     core) is not the path's cost."""
-    from . import geometry
+    from .. import geometry
     geometry.start_table_process(shape)
     deadline = time.monotonic() + timeout_s
     while geometry.ahead_state()["where"] == "thread" and time.monotonic() < deadline:
@@ -686,10 +686,10 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
     flight with the ground in view, which the full part's scene does not show.
     Rendering is not timed; each pass starts a fresh filter."""
     from sitl.measure import fusion_inputs
-    from . import geometry
-    from .config import CameraConfig, FusionConfig, RangefinderConfig, load_config
-    from .daemon import make_pipeline
-    from .fusion import ScaleFusion
+    from .. import geometry
+    from ..config import CameraConfig, FusionConfig, RangefinderConfig, load_config
+    from ..daemon import make_pipeline
+    from ..fusion import ScaleFusion
     out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
            "passes": passes, "rated": {"fps": fps, "fit_hz": fit_hz}, "lux": {}}
 

@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import data_spec_hint, resolve_data_spec
-from .errors import ConfigError, DataError
-from .sector_metrics import dangerous_margin_cm, dangerous_mask, phantom_mask
+from ..datasets import data_spec_hint, resolve_data_spec
+from ..errors import ConfigError, DataError
+from ..sector_metrics import dangerous_margin_cm, dangerous_mask, phantom_mask
 
 BANDS: dict[str, tuple[float, float]] = {"0-2": (0.0, 2.0), "2-5.5": (2.0, 5.5), "5.5-10": (5.5, 10.0),
                                           "10-20": (10.0, 20.0)}
@@ -259,12 +259,12 @@ def compare_draws(a: list[dict], b: list[dict], band: str, n_boot: int = 2000, s
 def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: int, sim_views: int,
                     downscale: int = 1):
     """Yield (scene name, [Sample, ...]) sequences for one --data value (generated lazily)."""
-    from .enhance.data import (MIDDLEBURY_TEST, MIDDLEBURY_TRAIN, downscale_scene, is_sim_dataset, load_scene,
+    from ..enhance.data import (MIDDLEBURY_TEST, MIDDLEBURY_TRAIN, downscale_scene, is_sim_dataset, load_scene,
                                load_sim_samples, lowlight_sample, scene_folders)
     if downscale != 1 and (spec.startswith("sim:") or is_sim_dataset(Path(spec))):
         raise ConfigError(f"--downscale {downscale}: only for Middlebury scenes, not --data {spec}")
     if spec.startswith("sim:"):
-        from .enhance.simdata import POSES, sim_samples
+        from ..enhance.simdata import POSES, sim_samples
         for k, name in enumerate(n for n in spec[4:].split(",") if n):
             if name not in POSES:
                 raise DataError(f"--data {spec}: unknown simulated scene '{name}' (known: {', '.join(POSES)})")
@@ -296,8 +296,8 @@ def screen_sequences(light_lux: float, frames: int, seed: int):
     from sitl.lowlight import LowLightCamera
     from sitl.scene import get_scene
     from sitl.stereo import match_depth
-    from .enhance.simdata import LEVEL_CAMERA_DOWN, ZED_640x360, render_pair
-    from .frame import DepthFrame
+    from ..enhance.simdata import LEVEL_CAMERA_DOWN, ZED_640x360, render_pair
+    from ..frame import DepthFrame
     scene = get_scene("screen")
     cam = LowLightCamera()
     intr = ZED_640x360
@@ -316,9 +316,9 @@ def screen_sequences(light_lux: float, frames: int, seed: int):
 
 # ------------------------------------------------------------------------------------ the run
 def _sectors(depth_m: np.ndarray, intr, layout_cache: dict):
-    from .config import ObstacleConfig
-    from .frame import Mount
-    from .geometry import make_layout, obstacle_distances_cm
+    from ..config import ObstacleConfig
+    from ..frame import Mount
+    from ..geometry import make_layout, obstacle_distances_cm
     key = (intr.width, intr.height, intr.fx, intr.cx, intr.cy)
     if key not in layout_cache:
         layout_cache[key] = make_layout("fov", [(intr, Mount())])
@@ -338,7 +338,7 @@ def _score_draw(enhancers, scores: list[Scores], spec: str, draw_seed: int, *, s
     """Score one draw of one --data value into ``scores`` (and close it as a draw); returns the plot
     examples (the last frame of each scene) if ``keep_examples``."""
     from tqdm import tqdm
-    from .geometry import guard_distances
+    from ..geometry import guard_distances
     examples = []
     starts = [sc.mark() for sc in scores]
     for scene_name, seq in tqdm(scene_sequences(spec, split, light_lux, frames, draw_seed, sim_views, downscale),
@@ -375,8 +375,8 @@ _WORKER_ENHANCERS: dict = {}      # per --jobs process: its enhancers, built onc
 def _draw_worker(job: tuple) -> tuple[list[Scores], list]:
     """One draw in a --jobs process: fresh sums, the process's own enhancers (one torch thread)."""
     names, cfg, spec, draw_seed, kw = job
-    from .enhance import make_enhancer
-    from .enhance.torch_opt import set_num_threads
+    from ..enhance import make_enhancer
+    from ..enhance.torch_opt import set_num_threads
     set_num_threads(1)
     key = (tuple(names), repr(cfg))
     if key not in _WORKER_ENHANCERS:
@@ -395,8 +395,8 @@ def evaluate(names: list[str], specs: list[str], light_lux: float, *, split: str
     Middlebury. Everything is pooled, and each result also keeps each draw's band sums ("draws").
     ``jobs`` > 1 scores the draws in that many processes (the same numbers, up to float rounding)."""
     from tqdm import tqdm
-    from .config import EnhancerConfig
-    from .enhance import make_enhancer
+    from ..config import EnhancerConfig
+    from ..enhance import make_enhancer
     cfg = cfg or EnhancerConfig()
     # Built here even with --jobs: a wrong name or weights file fails before any process starts.
     enhancers = [make_enhancer(n, cfg) for n in names]
@@ -610,9 +610,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .config import EnhancerConfig
-    from .enhance import default_name, enhancer_names
-    from .enhance.torch_opt import set_num_threads
+    from ..config import EnhancerConfig
+    from ..enhance import default_name, enhancer_names
+    from ..enhance.torch_opt import set_num_threads
     set_num_threads(args.threads)   # torch's and onnxruntime's: eval runs without torch too
     if args.all:
         names = [n for n in enhancer_names() if n != "default"]
@@ -668,7 +668,7 @@ def run(args: argparse.Namespace) -> int:
             if r["model"] == "default":
                 r["resolves_to"] = default_name(cfg)
     for spec, results in sections:
-        from .enhance.data import is_sim_dataset
+        from ..enhance.data import is_sim_dataset
         light = "its own light levels" if is_sim_dataset(spec) else f"{args.light:g} lux"
         print(f"== {spec} ({light})")
         for r in results:
@@ -770,8 +770,8 @@ def targets_markdown(sections, default: str) -> list[str]:
 
 def results_markdown(args, sections, cmd: str = "") -> str:
     """docs/results.md: how it was made, one table per data set, the screen protocol, the targets."""
-    from .config import EnhancerConfig
-    from .enhance import default_name
+    from ..config import EnhancerConfig
+    from ..enhance import default_name
     default = default_name(EnhancerConfig(weights_dir=args.weights_dir))
     guarded = all(r.get("sector_guard") for _spec, results in sections for r in results)
     draws = getattr(args, "draws", 1)

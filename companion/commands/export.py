@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CompanionError, ConfigError, ModelError
+from ..errors import CompanionError, ConfigError, ModelError
 
 OPSET = 17
 INPUT_NAMES = {"paper-depth": ["depth_n"], "paper-stereo": ["depth_n", "left", "right"],
@@ -55,10 +55,10 @@ def have(module: str) -> bool:
 
 def load_model(name: str, weights_dir: str = ""):
     """(arch, torch model in eval mode, weights path) for a learned enhancer name ('default' resolves)."""
-    from .config import EnhancerConfig
-    from .enhance import LEARNED, default_name, weights_folder
-    from .enhance.models import ARCHITECTURES
-    from .enhance.weights import load_weights, model_entry
+    from ..config import EnhancerConfig
+    from ..enhance import LEARNED, default_name, weights_folder
+    from ..enhance.models import ARCHITECTURES
+    from ..enhance.weights import load_weights, model_entry
     cfg = EnhancerConfig(weights_dir=weights_dir)
     arch = default_name(cfg) if name == "default" else name
     if arch not in LEARNED:
@@ -73,7 +73,7 @@ def load_model(name: str, weights_dir: str = ""):
 
 def example_inputs(arch: str, width: int, height: int, seed: int = 7):
     """Network inputs (torch tensors, through models.to_inputs) for the fixed synthetic check frame."""
-    from .enhance import fast
+    from ..enhance import fast
     depth, left, right = fast.check_frame(height, width, seed)
     return fast.model_inputs(arch, depth, left, right)
 
@@ -82,7 +82,7 @@ def export_onnx(arch: str, model, out: Path, width: int, height: int) -> Path:
     """Write the folded float32 network to ``out`` (ONNX, opset 17, traced at width x height, height and
     width dynamic). Raises ExportError."""
     import torch
-    from .enhance.fast import fold_batchnorm
+    from ..enhance.fast import fold_batchnorm
     if not have("onnx"):
         raise ExportError("torch 2.13's ONNX exporter needs the 'onnx' Python package (and 'onnxscript' for "
                           "its default dynamo exporter), which is not installed in this environment: "
@@ -124,8 +124,8 @@ def compare(arch: str, ref_out, got_out, inputs) -> dict:
     largest gate difference of the keep threshold: float rounding decides those (``threshold_pixels``).
     """
     import torch
-    from .enhance import fast
-    from .enhance.rules import KEEP_MIN
+    from ..enhance import fast
+    from ..enhance.rules import KEEP_MIN
     got_t = tuple(torch.from_numpy(np.asarray(o, np.float32)) for o in got_out)
     ref = fast.depth_of(arch, ref_out, inputs)
     got = fast.depth_of(arch, got_t[0] if len(got_t) == 1 else got_t, inputs)
@@ -152,7 +152,7 @@ def check_export(path: Path, arch: str, model, width: int, height: int) -> dict:
     import torch
     from sitl.simple_world import SimpleWorld
     from .bench import bench_intrinsics
-    from .enhance import fast
+    from ..enhance import fast
     onnx.checker.check_model(str(path))
     # onnx's reference evaluator is pure Python: it checks at 1/4 size (the axes are dynamic).
     sizes = check_sizes(width, height, 1 if have("onnxruntime") else 4)
@@ -175,7 +175,7 @@ def check_export(path: Path, arch: str, model, width: int, height: int) -> dict:
 
 def ship(arch: str, folder: Path, report: dict) -> None:
     """Record ``folder/<arch>.onnx`` and its sha256 in the manifest (the .onnx the daemon may run)."""
-    from .enhance.weights import read_manifest, sha256_file, write_manifest
+    from ..enhance.weights import read_manifest, sha256_file, write_manifest
     manifest = read_manifest(folder)
     entry = manifest["models"][arch]
     entry["onnx"] = Path(report["onnx"]).name
@@ -200,10 +200,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .enhance import LEARNED
-    from .enhance.onnx_runtime import onnx_file
-    from .enhance.torch_opt import require_torch
-    from .enhance.weights import model_entry
+    from ..enhance import LEARNED
+    from ..enhance.onnx_runtime import onnx_file
+    from ..enhance.torch_opt import require_torch
+    from ..enhance.weights import model_entry
     require_torch("export")
     if args.all and not args.ship:
         raise ConfigError("--all writes one file per model: give --ship, not --onnx")

@@ -15,8 +15,8 @@ import argparse
 import os
 import sys
 
-from . import datasets
-from .errors import ConfigError, DataError
+from .. import datasets
+from ..errors import ConfigError, DataError
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
