@@ -824,7 +824,7 @@ def test_a_forked_child_drops_the_parents_shared_tables_and_still_gets_its_dista
 def test_shared_tables_file_falls_back_when_dev_shm_is_full(monkeypatch):
     """A full /dev/shm (a container's 64 MB) is refused up front, not met later as SIGBUS: the file
     goes to the temporary folder instead, allocated and mapped."""
-    from companion import geometry_proc
+    from companion.geometry import proc as geometry_proc
     real = os.posix_fallocate
 
     def full_shm(fd, offset, size):
@@ -845,7 +845,7 @@ def test_shared_tables_file_falls_back_when_dev_shm_is_full(monkeypatch):
 
 def test_shared_tables_file_falls_back_when_dev_shm_is_not_writable(monkeypatch):
     import tempfile
-    from companion import geometry_proc
+    from companion.geometry import proc as geometry_proc
     real = tempfile.mkstemp
 
     def read_only_shm(*args, dir=None, **kwargs):

@@ -8,7 +8,7 @@ tables straight into shared memory, and the pipeline thread only waits for its r
 
 Parent side: :class:`TableProcess`, one per process, started by the geometry on first use and gone at
 exit (the worker reads EOF when this process's end of its pipe closes, however it ends). Worker side:
-``python -m companion.geometry_proc PATH HEIGHT WIDTH SLOTS``, the slots being views of the shared file.
+``python -m companion.geometry.proc PATH HEIGHT WIDTH SLOTS``, the slots being views of the shared file.
 Messages both ways are length-prefixed pickles; the worker builds with the same code and the same row
 blocks as the call itself, so its tables are the same bits (tests/test_geometry.py checks).
 """
@@ -107,10 +107,10 @@ class TableProcess:
         self._closing = False
         env = dict(os.environ)
         # The worker imports this package from wherever this process did.
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         try:
-            self._proc = subprocess.Popen([sys.executable, "-m", "companion.geometry_proc", self._path, str(h),
+            self._proc = subprocess.Popen([sys.executable, "-m", "companion.geometry.proc", self._path, str(h),
                                            str(w), str(slots)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                           env=env, start_new_session=True)   # no terminal's Ctrl-C
         except OSError:
@@ -212,7 +212,7 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     path, h, w, slots = argv[0], int(argv[1]), int(argv[2]), int(argv[3])
-    from . import geometry
+    from .. import geometry
     with open(path, "r+b") as f:
         mm = mmap.mmap(f.fileno(), slots * _ARRAYS * h * w * 4)
     tables = _views(mm, h, w, slots)

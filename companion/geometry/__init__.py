@@ -58,10 +58,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .config import ObstacleConfig
-from .errors import ConfigError, SourceError
-from .frame import Intrinsics, Mount, body_from_mount, level_from_body, rot_z
-from .workers import helper
+from ..config import ObstacleConfig
+from ..errors import ConfigError, SourceError
+from ..frame import Intrinsics, Mount, body_from_mount, level_from_body, rot_z
+from ..workers import helper
 
 log = logging.getLogger("companion.geometry")
 
@@ -777,7 +777,7 @@ def _build(builder: _TableBuilder, scratch: _Scratch, t: _Tables, halves: list[t
             builder.block(scratch, b0, b1, t)
 
 
-# The table process (companion/geometry_proc.py): one per process, started with the pipeline
+# The table process (companion/geometry/proc.py): one per process, started with the pipeline
 # (start_table_process) or by the first build ahead.
 _PROC_LOCK = threading.Lock()
 _PROC = None                # TableProcess, or None
@@ -812,7 +812,7 @@ def _table_process(shape: tuple[int, int]):
         if not _PROC_WANTED:
             return None
         if _PROC is None:
-            from .geometry_proc import TableProcess
+            from .proc import TableProcess
             try:
                 _PROC = TableProcess(shape, _PROC_SLOTS)
             except OSError as e:
@@ -887,7 +887,7 @@ def _prepare_quietly(*args) -> bool:
 def prepare_tables_async(intrinsics: Intrinsics, mount: Mount, roll_rad: float, pitch_rad: float,
                          layout: SectorLayout, cfg: ObstacleConfig) -> "Future[bool] | None":
     """:func:`prepare_tables` beside the caller's other work (the pipeline's enhancer and fusion): in the
-    table process (companion/geometry_proc.py) once it runs, else on the geometry's table thread. Wait
+    table process (companion/geometry/proc.py) once it runs, else on the geometry's table thread. Wait
     on the future before the call; True once the tables are cached. None on one core, where there is
     nothing to run it beside. Never raises: a failed build is simply not cached."""
     if _PARTS < 2:
