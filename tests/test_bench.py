@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from companion import cli
-from companion.commands import bench
+from companion import benchmark as bench, cli
+from companion.benchmark import full
 from companion.errors import ConfigError
 from sitl.dataset import MIDDLEBURY_TEST, MIDDLEBURY_TRAIN
 from tests.conftest import need_set
@@ -37,7 +37,7 @@ def test_stats_ms():
 
 
 def test_gap_meter_rate_and_largest_gap():
-    m = bench._GapMeter()
+    m = full._GapMeter()
     for t in (0.0, 1.0, 2.0, 3.5, 4.5, 4.5):      # a repeated time is not a new message
         m.add(t)
     r = m.result()

@@ -15,7 +15,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from companion.cli import main
 from companion.config import Config
 from companion.errors import LogError
-from companion.commands.inspect import format_summary, load, read_tlog, summarize, write_plots
+from companion.logs.plots import write_plots
+from companion.logs.summary import format_summary, summarize
+from companion.logs.tlog import load, read_tlog
 from companion.recorder import RunRecorder
 
 # A ground station's logger: pymavlink's mavutil with setup_logfile, receiving real MAVLink 2

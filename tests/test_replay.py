@@ -15,7 +15,7 @@ from companion.config import Config, replace
 from companion.errors import ConfigError, LogError
 from companion.frame import Attitude, DepthFrame, RangeSample
 from companion.recorder import RunRecorder, read_jsonl
-from companion.commands.replay import REFERENCE_NAME, check, compare_messages, make_pipeline, parse_tolerance, replay_run
+from companion.logs.replay import REFERENCE_NAME, check, compare_messages, make_pipeline, parse_tolerance, replay_run
 from sitl.simple_world import ZED_640x360, SimpleWorld
 
 INTR = ZED_640x360.scaled(160, 90)
@@ -277,7 +277,7 @@ def test_a_hovering_sitl_run_averages_over_frames_and_replays_identically(tmp_pa
 def test_a_run_recorded_before_the_sector_guard_replays_without_it(tmp_path):
     """Runs recorded before enhancer.guard existed sent the enhancer's own sectors; replayed, they get the
     same (guard off), while a run that recorded the key keeps what it recorded."""
-    from companion.commands.replay import recorded_config
+    from companion.logs.replay import recorded_config
     old = {"config": {"enhancer": {"name": "ours", "device": "auto"}}}
     assert recorded_config(old, tmp_path).enhancer.guard is False
     new = {"config": {"enhancer": {"name": "ours", "guard": True}}}
@@ -291,7 +291,7 @@ def test_a_run_recorded_before_the_sector_guard_replays_without_it(tmp_path):
 def test_a_run_with_the_default_enhancer_replays_the_one_it_ran():
     """'default' is the manifest's choice at the time (none until 2026-12-17, consensus since): a replay
     runs the enhancer the run resolved it to, recorded in run.json's model, not today's default."""
-    from companion.commands.replay import recorded_config
+    from companion.logs.replay import recorded_config
     then = {"config": {"enhancer": {"name": "default", "guard": True}}, "model": {"name": "default", "resolved": "none"}}
     assert recorded_config(then, Path(".")).enhancer.name == "none"
     named = {"config": {"enhancer": {"name": "ours"}}, "model": {"name": "ours", "resolved": "ours"}}

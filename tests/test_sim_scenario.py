@@ -69,8 +69,9 @@ def test_a_recorded_scenario_inspects_and_replays_identically(tmp_path):
     """`companion sitl --scenario` writes a run folder on the simulated clock like any other run."""
     import json
     from companion import cli
-    from companion.commands.inspect import load, summarize
-    from companion.commands.replay import check, replay_run
+    from companion.logs.summary import summarize
+    from companion.logs.tlog import load
+    from companion.logs.replay import check, replay_run
     runs = tmp_path / "runs"
     rc = cli.main(["sitl", "--scenario", "dropout", "--duration", "2.5", "--light", "30",
                    "--set", f'log.dir="{runs}"', "--set", 'camera.resolution="640x360"'])

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from companion.config import replace  # noqa: E402
-from companion.commands.replay import replay_run, write_reference  # noqa: E402
+from companion.logs.replay import replay_run, write_reference  # noqa: E402
 from sitl.simple_world import ZED_640x360  # noqa: E402
 from tests.test_replay import _cfg, record_run  # noqa: E402
 
