@@ -1,13 +1,18 @@
-"""Stereo matching for the companion's own sources (the UVC camera): rectified 8-bit pair -> depth.
+"""Stereo matching: rectified 8-bit pair -> depth. The one matcher of the project: the uvc source, the
+simulated camera, the enhancers and eval all match with it.
 
-Lives in companion/ because a live source must not depend on the simulator (sitl/stereo.py has the
-simulator's matcher with the same conventions). Depth is Z along the optical axis,
-``Z = fx * B / d``, float32 HxW metres, in ZED conventions:
+Depth is Z along the optical axis, ``Z = fx * B / (d + doffs)`` (``doffs`` the principal-point offset
+between the cameras: Middlebury's, 0 for rectified camera images), float32 HxW metres, in ZED conventions:
 
 - NaN   no match (occluded, untextured, refused by the uniqueness / left-right / speckle checks, or in
         the left band where the right image has no partner);
-- -inf  closer than ``min_depth_m``;
+- -inf  closer than ``min_depth_m`` (reachable only inside the disparity range: 64 disparities with
+        fx B = 31.7 px m, the simulated ZED at 640x360, reach 0.50 m; nearer, there is no true match);
 - +inf  farther than ``max_depth_m`` (including zero disparity).
+
+Two configurations: ``MatcherParams()``, the uvc source's (sub-pixel refinement, below), and
+``zed_params()``, the simulator's model of the ZED SDK (OpenCV's own sub-pixel value, the range scaled
+with the image), which the simulated camera and the enhancers' re-matching use.
 
 Two OpenCV matchers: ``sgbm`` (semi-global, 3-way mode: dense, the default) and ``bm`` (block
 matching: faster, sparser, needs texture).
@@ -24,6 +29,7 @@ normalised images themselves (``refine_subpixel``) removes the bias;
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -50,6 +56,7 @@ class MatcherParams:
     subpixel: str = "lk"                  # 'lk': refine_subpixel after matching; 'sgbm': OpenCV's own
     texture_excess: float = 1.0           # keep matches where local variance > (1 + this) x noise variance
     texture_window: int = 9               # ... over this window (px, odd); 0 excess disables the test
+    min_disparity: int = 0                # px; the search covers min .. min + num_disparities - 1
 
     def check(self) -> "MatcherParams":
         if self.matcher not in ("sgbm", "bm"):
@@ -82,12 +89,13 @@ class StereoMatcher:
             # disparities), beside the image statistics, which need only the images.
             self._speckle_filter = p.speckle_window_size > 0
             self._m = cv2.StereoSGBM_create(
-                minDisparity=0, numDisparities=p.num_disparities, blockSize=p.block_size,
+                minDisparity=p.min_disparity, numDisparities=p.num_disparities, blockSize=p.block_size,
                 P1=8 * area, P2=32 * area, disp12MaxDiff=p.disp12_max_diff, preFilterCap=63,
                 uniquenessRatio=p.uniqueness_ratio, speckleWindowSize=0,
                 speckleRange=p.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
         else:
             self._m = cv2.StereoBM_create(numDisparities=p.num_disparities, blockSize=p.block_size)
+            self._m.setMinDisparity(p.min_disparity)
             self._m.setUniquenessRatio(p.uniqueness_ratio)
             self._m.setSpeckleWindowSize(p.speckle_window_size)
             self._m.setSpeckleRange(p.speckle_range)
@@ -100,12 +108,12 @@ class StereoMatcher:
         if left_u8.shape != right_u8.shape or left_u8.ndim != 2 or left_u8.dtype != np.uint8:
             raise SourceError(f"stereo pair must be two uint8 HxW images of one size, got "
                               f"{left_u8.dtype} {left_u8.shape} and {right_u8.dtype} {right_u8.shape}")
-        raw = self._m.compute(left_u8, right_u8)          # int16, disparity x 16; < 0 = no match
+        raw = self._m.compute(left_u8, right_u8)          # int16, disparity x 16; < min_disparity = no match
         p = self.p
         speckles = None
         if self._speckle_filter:   # as SGBM does it: rejected speckles become (minDisparity - 1) x 16
-            speckles = helper("stereo").submit(cv2.filterSpeckles, raw, -16, p.speckle_window_size,
-                                               16 * p.speckle_range)
+            speckles = helper("stereo").submit(cv2.filterSpeckles, raw, 16 * (p.min_disparity - 1),
+                                               p.speckle_window_size, 16 * p.speckle_range)
         try:
             # The texture test and the refinement's normalisation share the left image's local statistics.
             stats = local_mean_var(left_u8, p.texture_window) if p.texture_excess > 0 else None
@@ -117,7 +125,7 @@ class StereoMatcher:
             if speckles is not None:
                 raw = speckles.result()[0]                 # waited for even if this thread raised
         disp = np.multiply(raw, np.float32(1.0 / 16.0), dtype=np.float32)
-        _put(disp, np.nan, raw < 0)
+        _put(disp, np.nan, raw < 16 * p.min_disparity)
         if keep is not None:
             _put(disp, np.nan, ~keep)
         if images is not None:
@@ -130,16 +138,53 @@ class StereoMatcher:
             self._grid_xy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         return self._grid_xy
 
-    def depth(self, left_u8: np.ndarray, right_u8: np.ndarray, fx_px: float, baseline_m: float) -> np.ndarray:
+    def depth(self, left_u8: np.ndarray, right_u8: np.ndarray, fx_px: float, baseline_m: float,
+              doffs_px: float = 0.0) -> np.ndarray:
         # after the refinement, so that disparity() stays the plain chain's (tests/test_stereo.py)
         disp = unmatchable(self.disparity(left_u8, right_u8), self.p.block_size)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.float32(fx_px * baseline_m) / disp
-        _put(depth, np.inf, disp == 0)
-        _put(depth, np.inf, depth > self.p.max_depth_m)
-        _put(depth, -np.inf, depth < self.p.min_depth_m)
-        _put(depth, np.nan, np.isnan(disp))
-        return depth
+        return disparity_to_depth(disp, fx_px, baseline_m, self.p, doffs_px)
+
+
+def disparity_to_depth(disp_px: np.ndarray, fx_px: float, baseline_m: float, params: MatcherParams | None = None,
+                       doffs_px: float = 0.0) -> np.ndarray:
+    """Disparity (px, NaN unmatched) -> depth in ZED conventions (float32 HxW, see module doc), with
+    ``params``' depth range."""
+    p = params or MatcherParams()
+    d = disp_px if doffs_px == 0 else disp_px + np.float32(doffs_px)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.float32(fx_px * baseline_m) / d
+    _put(depth, np.inf, d <= 0)               # zero (or negative) disparity: at infinity
+    _put(depth, np.inf, depth > p.max_depth_m)
+    _put(depth, -np.inf, depth < p.min_depth_m)
+    _put(depth, np.nan, np.isnan(disp_px))
+    return depth
+
+
+def zed_params(width: int = 640, height: int = 360, **overrides) -> MatcherParams:
+    """The simulator's ZED SDK model at ``width`` x ``height``: OpenCV's sub-pixel value (no refinement),
+    64 disparities at 640 px wide, 128 at 1280, and the speckle window (smallest kept blob) 300 px at
+    640x360, scaled with the image area. ``overrides``: other MatcherParams fields.
+
+    The strict uniqueness, large speckle window and texture test are what keeps SGBM from inventing
+    near obstacles out of noise in the dark (docs/simulation.md); the SDK's confidence thresholds play
+    the same role."""
+    kw = dict(subpixel="sgbm", num_disparities=max(16, int(round(64 * width / 640 / 16)) * 16),
+              block_size=5 if width <= 800 else 7,
+              speckle_window_size=max(50, int(round(300 * width * height / (640 * 360)))))
+    kw.update(overrides)
+    return MatcherParams(**kw)
+
+
+@functools.lru_cache(maxsize=32)
+def _matcher(params: MatcherParams) -> StereoMatcher:
+    return StereoMatcher(params)
+
+
+def match_depth(left_u8: np.ndarray, right_u8: np.ndarray, fx_px: float, baseline_m: float,
+                params: MatcherParams | None = None, doffs_px: float = 0.0) -> np.ndarray:
+    """One pair -> depth_m (see module doc) with ``params`` (default ``zed_params()``), on a matcher
+    kept per setting. ``fx_px`` in pixels, ``baseline_m`` in metres."""
+    return _matcher(params or zed_params()).depth(left_u8, right_u8, fx_px, baseline_m, doffs_px)
 
 
 def unmatchable(disp_px: np.ndarray, block_size: int) -> np.ndarray:
@@ -301,5 +346,5 @@ def refine_subpixel(disp_px: np.ndarray, left_u8: np.ndarray, right_u8: np.ndarr
     return out
 
 
-__all__ = ["MatcherParams", "StereoMatcher", "unmatchable", "disparity_sigma_px", "refine_subpixel", "refine_images", "noise_sigma", "textured",
-           "local_mean_var"]
+__all__ = ["MatcherParams", "StereoMatcher", "zed_params", "match_depth", "disparity_to_depth", "unmatchable",
+           "disparity_sigma_px", "refine_subpixel", "refine_images", "noise_sigma", "textured", "local_mean_var"]

@@ -2,9 +2,10 @@
 
 Each capture ray-casts the left and right rectified views (exact geometry), exposes both through the
 low-light sensor model (shared auto exposure, independent noise) and runs real SGBM on the degraded
-pair: the depth's holes, edge fattening and noise come from the matching, never from noise added to
-the true depth. ``truth_m`` carries the exact depth of the left view. ``sensor`` describes the native
-2 um pixel; a smaller output mode combines (2208 / width)^2 native pixels per output pixel.
+pair (companion.stereo, as zed_params configures it for the ZED SDK): the depth's holes, edge
+fattening and noise come from the matching, never from noise added to the true depth. ``truth_m``
+carries the exact depth of the left view. ``sensor`` describes the native 2 um pixel; a smaller
+output mode combines (2208 / width)^2 native pixels per output pixel.
 
 Intrinsics (see docs/sensors.md, rough focal lengths): HD720 1280x720 fx = fy = 528 px; VGA 672x376
 fx = fy = 264 px; the default 640x360 is HD720 scaled by one half (fx = 264 px). Baseline 120 mm.
@@ -18,11 +19,11 @@ import numpy as np
 
 from companion.errors import ConfigError
 from companion.frame import DepthFrame, Intrinsics, Mount
+from companion.stereo import MatcherParams, match_depth, zed_params
 
 from .lowlight import Exposure, LowLightCamera, SensorParams
 from .raycast import render
 from .scene import Scene
-from .stereo import StereoParams, match_depth
 from .vehicle import VehicleState
 
 BASELINE_M = 0.12
@@ -56,19 +57,16 @@ class SimDepthFrame(DepthFrame):
     lux: float = 0.0
 
 
-def default_stereo(intr: Intrinsics) -> StereoParams:
-    """SGBM settings scaled with the image: 64 disparities at 640 px wide, 128 at 1280; the speckle
-    window (smallest kept blob) is 300 px at 640x360, scaled with the image area."""
-    nd = max(16, int(round(64 * intr.width / 640 / 16)) * 16)
-    speckle = max(50, int(round(300 * intr.width * intr.height / (640 * 360))))
-    return StereoParams(num_disparities=nd, block_size=5 if intr.width <= 800 else 7, speckle_window_size=speckle)
+def default_stereo(intr: Intrinsics) -> MatcherParams:
+    """The ZED SDK model's matcher settings for these intrinsics (companion.stereo.zed_params)."""
+    return zed_params(intr.width, intr.height)
 
 
 class StereoCamera:
     """Left/right pinhole pair on the vehicle. ``capture`` gives one ZED-like DepthFrame."""
 
     def __init__(self, scene: Scene, resolution: str | Intrinsics = "640x360", mount: Mount | None = None,
-                 sensor: SensorParams | None = None, stereo: StereoParams | None = None,
+                 sensor: SensorParams | None = None, stereo: MatcherParams | None = None,
                  name: str = "sim-zed", depth_fn=None) -> None:
         self.scene = scene
         self.intrinsics = resolution if isinstance(resolution, Intrinsics) else intrinsics_for(resolution)

@@ -32,11 +32,11 @@ import cv2
 import numpy as np
 
 from companion.errors import ConfigError, DataError
+from companion.stereo import MatcherParams, match_depth, zed_params
 
 from .camera import StereoCamera, true_zed_depth
 from .lowlight import SensorParams, degrade_pair
 from .scene import get_scene
-from .stereo import StereoParams, match_depth
 from .vehicle import VehicleState
 
 # Free space per built-in scene: x, y ranges (NED m), yaw range (deg), camera height range (m).
@@ -172,7 +172,7 @@ def middlebury_scenes(root: str | Path, split: str = "train") -> tuple[str, ...]
 
 def load_middlebury_pairs(dir: str | Path, lux: float, seed: int = 0, scenes: tuple[str, ...] | None = None,
                           split: str = "train", params: SensorParams | None = None,
-                          stereo: StereoParams | None = None) -> list[dict]:
+                          stereo: MatcherParams | None = None) -> list[dict]:
     """Real Middlebury 2014 scenes made into low-light pairs.
 
     ``dir``: the middlebury2014 folder; ``split``: 'train' (default: the fixed train/validation
@@ -203,7 +203,7 @@ def load_middlebury_pairs(dir: str | Path, lux: float, seed: int = 0, scenes: tu
             truth = (b * f / (disp + doffs)).astype(np.float32)
         truth[~np.isfinite(disp)] = np.nan
         nd = int(math.ceil(calib["ndisp"] / 16.0)) * 16
-        sp = stereo or StereoParams(num_disparities=nd, max_depth_m=40.0)
+        sp = stereo or zed_params(num_disparities=nd, max_depth_m=40.0)
         rng = np.random.default_rng([seed, k])
         left, right = degrade_pair(im0, im1, lux, rng, params)
         grey0, grey1 = cv2.cvtColor(im0, cv2.COLOR_BGR2GRAY), cv2.cvtColor(im1, cv2.COLOR_BGR2GRAY)

@@ -64,12 +64,11 @@ def middlebury_frames(split: str, lux: float, camera: str, draws: int = 2, seed:
     from companion.benchmark import middlebury_640x360
     from companion.datasets import find_set
     from companion.frame import Intrinsics, Mount
-    from companion.stereo import StereoMatcher, unmatchable
+    from companion.stereo import StereoMatcher, disparity_to_depth, match_depth, unmatchable
     from companion.sources.uvc import matcher_params
     from .camera import SimDepthFrame
     from .dataset import MIDDLEBURY_TEST, MIDDLEBURY_TRAIN
     from .lowlight import degrade_pair
-    from .stereo import disparity_to_depth, match_depth
     scenes = MIDDLEBURY_TEST if split == "test" else MIDDLEBURY_TRAIN
     rng = np.random.default_rng(seed)
     uvc = StereoMatcher(matcher_params(CameraConfig())) if camera == "uvc" else None

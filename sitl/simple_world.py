@@ -21,7 +21,7 @@ from companion.frame import DepthFrame, Intrinsics, Mount, RangeSample
 from companion.sources.pacing import Pacer
 
 # The VGA mode's 264 px scaled to 640 wide (square pixels, fx 251 px): this world's camera and the views
-# companion train / eval render (companion/enhance/simdata.py). camera.py's 640x360 is HD720 halved (264 px).
+# companion train / eval render (sitl/training_views.py). camera.py's 640x360 is HD720 halved (264 px).
 ZED_640x360 = Intrinsics(fx=264.0 * 640 / 672, fy=264.0 * 640 / 672, cx=319.5, cy=179.5,
                          width=640, height=360, baseline_m=0.12)
 

@@ -19,7 +19,7 @@ from companion.config import EnhancerConfig
 from companion.enhance import LEARNED, LearnedEnhancer, make_enhancer, rules
 from companion.enhance.models import ARCHITECTURES, to_depth, to_inputs
 from companion.enhance.onnx_runtime import OnnxEnhancer, providers_for
-from companion.enhance.simdata import ZED_640x360, sim_samples
+from sitl.training_views import ZED_640x360, sim_samples
 from companion.enhance.weights import load_weights, read_manifest, sha256_file, shipped_dir
 from companion.errors import ConfigError, ModelError
 from companion.frame import DepthFrame

@@ -145,7 +145,8 @@ def test_eval_feeds_its_static_sequences_as_still_unless_moving(tmp_path):
 
 
 def test_downscaled_middlebury_has_zed_like_disparities_and_its_truth(tmp_path, capsys):
-    from companion.enhance.data import downscale_scene, load_scene, lowlight_sample
+    from companion.enhance.data import downscale_scene, load_scene
+    from sitl.training_views import lowlight_sample
     scene = load_scene(need_set("middlebury2014") / "ArtL")
     small = downscale_scene(scene, 3)
     h, w = scene.left_u8.shape

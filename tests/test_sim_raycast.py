@@ -158,7 +158,7 @@ def test_outdoor_scenes_are_where_their_files_say(name, ahead_m):
     # origin, looking north, the ground's Z below the centre row follows 1.5 m / tan(angle below the
     # axis), the building front stands ahead_m away above the horizon, and nothing of the scene lies
     # inside the free space its poses use, at either end of their yaw range.
-    from companion.enhance.simdata import POSES, ZED_640x360, render_pair
+    from sitl.training_views import POSES, ZED_640x360, render_pair
     from sitl.dataset import POSE_RANGES
     scene = get_scene(name)
     depth, left, right = render_pair(scene, 0.0, 0.0, 0.0, 1.5)
@@ -180,7 +180,7 @@ def test_sim_views_do_not_depend_on_how_the_scene_is_rendered(monkeypatch):
     darker (the sensor's Poisson draws then take other values), the same seed shows the same views."""
     import dataclasses
     import sitl.scene
-    from companion.enhance.simdata import sim_samples
+    from sitl.training_views import sim_samples
     intr = Intrinsics(40.0, 40.0, 79.5, 44.5, 160, 90, 0.12)
     first = sim_samples("room", 3, (1.0, 30.0), 5, intr)
     plain = sitl.scene.get_scene

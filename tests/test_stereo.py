@@ -182,7 +182,7 @@ def test_matcher_equals_the_plain_chain_on_real_pairs_in_the_dark(override):
 def test_depth_is_nan_where_the_matching_window_hangs_over_the_image(which):
     """A textured pair shifted 20 px: OpenCV matches its top and bottom two rows too (block 5), on a
     window half made of the replicated edge row; the depth sources give NaN there, and keep the rest."""
-    from sitl.stereo import StereoParams, match_depth
+    from companion.stereo import match_depth, zed_params
     rng = np.random.default_rng(0)
     tex = cv2.GaussianBlur((rng.random((120, 400)) * 255).astype(np.float32), (0, 0), 1.0)
     left = np.clip(tex, 0, 255).astype(np.uint8)
@@ -192,7 +192,7 @@ def test_depth_is_nan_where_the_matching_window_hangs_over_the_image(which):
         assert np.isfinite(m.disparity(left, right)[:2]).sum() > 500       # OpenCV's own output
         z = m.depth(left, right, 264.0, 0.12)
     else:
-        z = match_depth(left, right, 264.0, 0.12, StereoParams(texture_excess=0.0))
+        z = match_depth(left, right, 264.0, 0.12, zed_params(texture_excess=0.0))
     assert np.isnan(z[:2]).all() and np.isnan(z[-2:]).all()
     inner = z[2:-2, 100:350]
     assert np.isfinite(inner).mean() > 0.95 and np.nanmedian(inner) == pytest.approx(264.0 * 0.12 / 20, rel=0.01)

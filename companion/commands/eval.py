@@ -260,11 +260,12 @@ def scene_sequences(spec: str, split: str, light_lux: float, frames: int, seed: 
                     downscale: int = 1):
     """Yield (scene name, [Sample, ...]) sequences for one --data value (generated lazily)."""
     from ..enhance.data import (MIDDLEBURY_TEST, MIDDLEBURY_TRAIN, downscale_scene, is_sim_dataset, load_scene,
-                               load_sim_samples, lowlight_sample, scene_folders)
+                               load_sim_samples, scene_folders)
+    from sitl.training_views import lowlight_sample
     if downscale != 1 and (spec.startswith("sim:") or is_sim_dataset(Path(spec))):
         raise ConfigError(f"--downscale {downscale}: only for Middlebury scenes, not --data {spec}")
     if spec.startswith("sim:"):
-        from ..enhance.simdata import POSES, sim_samples
+        from sitl.training_views import POSES, sim_samples
         for k, name in enumerate(n for n in spec[4:].split(",") if n):
             if name not in POSES:
                 raise DataError(f"--data {spec}: unknown simulated scene '{name}' (known: {', '.join(POSES)})")
@@ -295,8 +296,8 @@ def screen_sequences(light_lux: float, frames: int, seed: int):
     """Yield (distance_m, frame generator) for the study's screen protocol in the simulator."""
     from sitl.lowlight import LowLightCamera
     from sitl.scene import get_scene
-    from sitl.stereo import match_depth
-    from ..enhance.simdata import LEVEL_CAMERA_DOWN, ZED_640x360, render_pair
+    from sitl.training_views import LEVEL_CAMERA_DOWN, ZED_640x360, render_pair
+    from ..stereo import match_depth
     from ..frame import DepthFrame
     scene = get_scene("screen")
     cam = LowLightCamera()

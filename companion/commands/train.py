@@ -46,9 +46,10 @@ class TrainData:
 def _samples_from_spec(spec: str, seed: int, per_scene: int, lux: tuple[float, float], log) -> list[list]:
     """Groups of samples (one group per scene, for a by-scene split) from one --data value."""
     from ..enhance.data import (MIDDLEBURY_TEST, is_sim_dataset, load_scene, load_sim_samples,
-                               lowlight_sample, scene_folders)
+                               scene_folders)
+    from sitl.training_views import lowlight_sample
     if spec.startswith("sim:"):
-        from ..enhance.simdata import POSES, sim_samples
+        from sitl.training_views import POSES, sim_samples
         groups = []
         for k, name in enumerate(n for n in spec[4:].split(",") if n):
             if name not in POSES:

@@ -32,6 +32,7 @@ from companion.config import EnhancerConfig
 from companion.errors import ConfigError
 from companion.enhance.ground import CONFIDENCE as GROUND_CONFIDENCE, fit_ground, ground_step
 from companion.frame import DepthFrame
+from companion.stereo import match_depth, zed_params
 
 
 _TINY = float(np.finfo(np.float32).smallest_subnormal)   # cv2.inRange(d, _TINY, _FLT_MAX): finite and > 0
@@ -302,7 +303,6 @@ class Photometric:
         return self._clahe.apply(den)
 
     def enhance(self, frame: DepthFrame) -> DepthFrame:
-        from sitl.stereo import StereoParams, match_depth
         if frame.left_grey is None or frame.right_grey is None:
             raise ConfigError("enhancer 'photometric' needs the left and right images, and this depth "
                               "source does not provide them (choose another enhancer.name)")
@@ -322,8 +322,8 @@ class Photometric:
         sigma = float(np.median(np.abs(lap - np.median(lap)))) * 1.4826 / math.sqrt(20.0)
         h = float(np.clip(1.2 * sigma, 3.0, 30.0))
         left, right = self.improve(frame.left_grey, h), self.improve(frame.right_grey, h)
-        params = StereoParams(num_disparities=max(16, num), min_disparity=min_disp, min_depth_m=0.05,
-                              max_depth_m=1000.0)
+        params = zed_params(num_disparities=max(16, num), min_disparity=min_disp, min_depth_m=0.05,
+                            max_depth_m=1000.0)
         depth = match_depth(left, right, k.fx, k.baseline_m, params)
         ok = finite_mask(depth)
         depth[~ok] = np.nan

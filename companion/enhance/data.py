@@ -1,4 +1,5 @@
-"""Data for training and evaluating enhancers: Middlebury 2014 scenes and simulator datasets.
+"""Data for training and evaluating enhancers: Middlebury 2014 scenes and simulator datasets (the
+samples the simulator renders, and its darkened Middlebury samples, are in sitl/training_views.py).
 
 A *sample* is what an enhancer sees plus the truth it is scored against:
 ``Sample(frame: DepthFrame, gt_depth_m: float32 HxW (NaN = no ground truth), name)``.
@@ -172,32 +173,6 @@ def scene_folders(root: str | Path, names: tuple[str, ...] | None = None,
     if names is not None:
         found = [p for p in found if p.name in names]
     return [p for p in found if p.name not in exclude]
-
-
-def stereo_params_for(scene: Scene):
-    from sitl.stereo import StereoParams
-    return StereoParams(num_disparities=scene.num_disparities, min_disparity=scene.min_disparity,
-                        min_depth_m=0.05, max_depth_m=1000.0)
-
-
-def lowlight_sample(scene: Scene, lux: float, rng: np.random.Generator, t_s: float = 0.0,
-                    seq: int = 0) -> Sample:
-    """Darken the scene with the simulator's sensor model at ``lux`` and match it with SGBM.
-
-    The frame's depth keeps the stereo conventions: NaN unmatched; the +-inf of the matcher (outside
-    the scene's search range) are also made NaN because the range is the scene's, not the camera's.
-    """
-    from sitl.lowlight import degrade_pair
-    from sitl.stereo import match_depth
-    if lux > 0 and math.isinf(lux):
-        left, right = scene.left_u8, scene.right_u8
-    else:
-        left, right = degrade_pair(scene.left_u8, scene.right_u8, lux, rng)
-    depth = match_depth(left, right, scene.intrinsics.fx, scene.intrinsics.baseline_m, stereo_params_for(scene))
-    depth[~np.isfinite(depth)] = np.nan
-    frame = DepthFrame(t_s=t_s, depth_m=depth, intrinsics=scene.intrinsics, source=f"middlebury:{scene.name}",
-                       seq=seq, left_grey=left, right_grey=right)
-    return Sample(frame, scene.gt_depth_m, scene.name)
 
 
 # ----------------------------------------------------------------------------------------------
