@@ -3,7 +3,7 @@
 OpenCV releases the GIL, so a stage can hand part of its work to a helper thread and do the rest
 itself: the geometry splits its rows ("geometry"); the stereo matcher runs SGBM's single-threaded
 speckle filter beside the image statistics ("stereo"). A frame's geometry tables are built ahead in a
-process of their own (companion/geometry_proc.py: numpy-heavy Python on a thread was serialised with
+process of their own (companion/geometry/proc.py: numpy-heavy Python on a thread was serialised with
 the fusion by the GIL); "geometry-tables" builds them only when that process is not available. Each has its own helper, so none waits behind another's work (the
 uvc matcher runs in the camera thread while the geometry runs in the pipeline thread).
 """

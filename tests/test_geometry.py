@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from companion import geometry
+from companion.geometry import ahead, cache, tables
 from companion.config import ObstacleConfig
 from companion.errors import ConfigError, SourceError
 from companion.frame import Intrinsics, Mount
@@ -524,7 +525,7 @@ def test_two_threads_on_halves_of_a_vga_frame_match_one_thread_and_the_reference
         layout = geometry.make_layout(kind, [(intr, mount)])
         ref = reference_distances(np.where(exclude, np.nan, depth), intr, mount, roll, pitch, layout, cfg)
         two = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg, exclude_mask=exclude)
-        monkeypatch.setattr(geometry, "_PARALLEL_MIN_PX", 10 ** 9)
+        monkeypatch.setattr(tables, "PARALLEL_MIN_PX", 10 ** 9)
         geometry.clear_cache()
         one = geometry.obstacle_distances_cm(depth, intr, mount, roll, pitch, layout, cfg, exclude_mask=exclude)
         monkeypatch.undo()
@@ -540,7 +541,7 @@ def test_the_bearing_polynomial_is_as_close_as_float32_arctan2():
     x = np.concatenate([rng.normal(size=4000), [0.0, -1.0, -1.0, 0.0, 0.0, 1.0, 3.0]]).astype(np.float32)
     y, x = (v * np.float32(100.0) for v in (y[None, :], x[None, :]))
     scratch = [np.empty_like(x) for _ in range(3)] + [np.empty(x.shape, np.uint8) for _ in range(2)]
-    got = geometry._approx_arctan2(y, x, *scratch)
+    got = tables._approx_arctan2(y, x, *scratch)
     exact = np.arctan2(y.astype(np.float64), x.astype(np.float64))
     # The same direction: -0.0 behind reads +pi here, -pi in numpy (the table takes numpy's value there:
     # f is then a whole number, which always gets np.arctan2).
@@ -559,9 +560,9 @@ def test_tables_give_np_arctan2s_elements_and_are_the_same_every_build(kind):
     nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
 
     def build():
-        b = geometry._TableBuilder(intr, mount, 0.1, -0.2, layout, cfg, nbins)
-        t = geometry._Tables(*(np.empty((360, 640), np.float32) for _ in range(3)), nbins)
-        sc = geometry._Scratch((90, 640))
+        b = tables.TableBuilder(intr, mount, 0.1, -0.2, layout, cfg, nbins)
+        t = tables.Tables(*(np.empty((360, 640), np.float32) for _ in range(3)), nbins)
+        sc = tables.Scratch((90, 640))
         for r0 in range(0, 360, 90):
             b.block(sc, r0, r0 + 90, t)
         return b, t
@@ -607,10 +608,10 @@ def _tables(intr, mount, roll, pitch, kind, fast_bearing):
     cfg = ObstacleConfig()
     nbins = cfg.max_distance_cm - cfg.min_distance_cm + 2
     layout = geometry.make_layout(kind, [(intr, mount)])
-    b = geometry._TableBuilder(intr, mount, roll, pitch, layout, cfg, nbins)
+    b = tables.TableBuilder(intr, mount, roll, pitch, layout, cfg, nbins)
     b.fast_bearing = fast_bearing
-    t = geometry._Tables(*(np.empty((intr.height, intr.width), np.float32) for _ in range(3)), nbins)
-    sc = geometry._Scratch((min(90, intr.height), intr.width))
+    t = tables.Tables(*(np.empty((intr.height, intr.width), np.float32) for _ in range(3)), nbins)
+    sc = tables.Scratch((min(90, intr.height), intr.width))
     for r0 in range(0, intr.height, 90):
         b.block(sc, r0, min(r0 + 90, intr.height), t)
     return t
@@ -621,7 +622,7 @@ def test_phase_and_polynomial_bearings_build_the_same_tables(kind):
     """cv2.phase decides the element of every pixel far from a boundary, np.arctan2 the rest: the
     tables are the same bits as from the polynomial path (itself checked against np.arctan2 above),
     including a camera looking straight down, whose nadir ray has no bearing at all."""
-    assert geometry._phase_is_accurate()           # this OpenCV: otherwise the polynomial is used
+    assert tables.phase_is_accurate()           # this OpenCV: otherwise the polynomial is used
     rng = np.random.default_rng(4)
     cases = [(Intrinsics(300.0, 300.0, 320.0, 180.0, 640, 360), Mount(pitch_deg=-90.0), 0.0, 0.0)]
     for _ in range(6):
@@ -637,8 +638,8 @@ def test_phase_and_polynomial_bearings_build_the_same_tables(kind):
 
 
 def _cached_tables(key):
-    with geometry._LOCK:
-        t = geometry._CACHE[key]
+    with cache.LOCK:
+        t = cache.CACHE[key]
         return tuple(getattr(t, k).copy() for k in ("base", "k100", "r_band"))
 
 
@@ -656,7 +657,7 @@ def _cases_built_inline(size, per_layout):
             mount = Mount(yaw_deg=float(rng.uniform(-30, 30)), pitch_deg=float(rng.uniform(-40, 10)))
             roll, pitch = (float(v) for v in rng.uniform(-0.4, 0.4, 2))
             args = (intr, mount, roll, pitch, geometry.make_layout(kind, [(intr, mount)]), cfg)
-            key = geometry._table_key(*args)
+            key = cache.table_key(*args)
             geometry.clear_cache()
             inline = geometry.obstacle_distances_cm(depth, *args)
             built_inline = _cached_tables(key)
@@ -708,13 +709,13 @@ def _ready_table_process(shape):
     geometry.use_table_process(True)
     geometry.clear_cache()
     deadline = time.monotonic() + 30.0
-    while geometry._table_process(shape) is None:
+    while ahead._table_process(shape) is None:
         assert time.monotonic() < deadline, "the table process did not start"
         time.sleep(0.05)
-    return geometry._PROC
+    return ahead._PROC
 
 
-@pytest.mark.skipif(geometry._PARTS < 2, reason="built ahead only with two cores or more")
+@pytest.mark.skipif(tables.PARTS < 2, reason="built ahead only with two cores or more")
 @pytest.mark.parametrize("size", [(640, 360), (320, 180), (64, 40)])
 def test_tables_built_in_the_table_process_are_those_the_call_builds(size):
     """The worker process builds into shared memory with the same code on the same row blocks (the
@@ -723,8 +724,8 @@ def test_tables_built_in_the_table_process_are_those_the_call_builds(size):
     try:
         for args, depth, key, inline, built_inline in _cases_built_inline(size, 4):
             assert geometry.prepare_tables_async(*args).result(timeout=30) is True
-            with geometry._LOCK:
-                assert geometry._CACHE[key].slot is not None and geometry._CACHE[key].slot[0] is proc
+            with cache.LOCK:
+                assert cache.CACHE[key].slot is not None and cache.CACHE[key].slot[0] is proc
             for a, b in zip(built_inline, _cached_tables(key)):
                 assert np.array_equal(a, b, equal_nan=True), (size, args[4].kind)
             assert np.array_equal(geometry.obstacle_distances_cm(depth, *args), inline), (size, args[4].kind)
@@ -753,13 +754,13 @@ class _SmallCamera:
         """The cached tables' shared slot (None: built on the thread)."""
         intr = intr or self.intr
         layout = geometry.make_layout("fov", [(intr, self.mount)])
-        with geometry._LOCK:
-            return geometry._CACHE[geometry._table_key(intr, self.mount, roll, 0.0, layout, self.cfg)].slot
+        with cache.LOCK:
+            return cache.CACHE[cache.table_key(intr, self.mount, roll, 0.0, layout, self.cfg)].slot
 
 
 @pytest.fixture
 def small_camera():
-    if geometry._PARTS < 2:
+    if tables.PARTS < 2:
         pytest.skip("built ahead only with two cores or more")
     try:
         yield _SmallCamera()
@@ -793,26 +794,27 @@ def test_a_dead_table_process_falls_back_to_the_thread_and_leaves_nothing_behind
     assert 390 <= int(d[36]) <= 400                 # the wall 4 m ahead
 
 
-@pytest.mark.skipif(not hasattr(os, "fork") or geometry._PARTS < 2, reason="fork, two cores")
+@pytest.mark.skipif(not hasattr(os, "fork") or tables.PARTS < 2, reason="fork, two cores")
 def test_a_forked_child_drops_the_parents_shared_tables_and_still_gets_its_distances():
     """Tables in the parent's shared slots would change under a forked child when the parent's worker
     reuses the slot: the child forgets them (and the worker) and builds its own."""
     script = textwrap.dedent("""
         import os, signal, time, numpy as np
         from companion import geometry as g
+        from companion.geometry import ahead, cache
         from companion.config import ObstacleConfig
         from companion.frame import Intrinsics, Mount
         intr, cfg = Intrinsics(300., 300., 320., 180., 640, 360), ObstacleConfig()
         layout = g.make_layout("fov", [(intr, Mount())])
         z = np.full((360, 640), 5.0, np.float32)
-        while g._table_process((360, 640)) is None:
+        while ahead._table_process((360, 640)) is None:
             time.sleep(0.05)
         assert g.prepare_tables_async(intr, Mount(), 0.01, 0.0, layout, cfg).result(timeout=30)
-        assert any(t.slot is not None for t in g._CACHE.values())
+        assert any(t.slot is not None for t in cache.CACHE.values())
         pid = os.fork()
         if pid == 0:
             signal.alarm(20)
-            ok = not any(t.slot is not None for t in g._CACHE.values()) and g._PROC is None
+            ok = not any(t.slot is not None for t in cache.CACHE.values()) and ahead._PROC is None
             d = g.obstacle_distances_cm(z, intr, Mount(), 0.01, 0.0, layout, cfg)
             os._exit(0 if ok and 499 <= int(d.min()) <= 500 else 3)
         print(os.waitpid(pid, 0)[1])

@@ -1,16 +1,16 @@
 """The geometry's per-pixel tables built ahead in a process of their own.
 
-``geometry.prepare_tables_async`` builds a frame's tables while the fusion runs. On a thread that
-overlapped nothing: both are Python driving numpy, and the GIL serialises them. On the 2-core AMD host a
-3 ms build beside the fusion made the fusion 3.5 ms slower; the same builds in another process slowed it
-by 0.5-1 ms (measured, docs/performance.md). So the build runs in a worker process that writes the
-tables straight into shared memory, and the pipeline thread only waits for its reply.
+``geometry.prepare_tables_async`` (ahead.py) builds a frame's tables while the fusion runs. On a thread
+that overlapped nothing: both are Python driving numpy, and the GIL serialises them. On the 2-core AMD
+host a 3 ms build beside the fusion made the fusion 3.5 ms slower; the same builds in another process
+slowed it by 0.5-1 ms (measured, docs/performance.md). So the build runs in a worker process that writes
+the tables straight into shared memory, and the pipeline thread only waits for its reply.
 
 Parent side: :class:`TableProcess`, one per process, started by the geometry on first use and gone at
 exit (the worker reads EOF when this process's end of its pipe closes, however it ends). Worker side:
 ``python -m companion.geometry.proc PATH HEIGHT WIDTH SLOTS``, the slots being views of the shared file.
-Messages both ways are length-prefixed pickles; the worker builds with the same code and the same row
-blocks as the call itself, so its tables are the same bits (tests/test_geometry.py checks).
+Messages both ways are length-prefixed pickles; the worker builds with the same code (tables.py) and the
+same row blocks as the call itself, so its tables are the same bits (tests/test_geometry.py checks).
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ import threading
 from concurrent.futures import Future
 
 import numpy as np
+
+from .tables import BLOCK_ROWS, Scratch, TableBuilder, Tables, bins_per_element, build_tables, phase_is_accurate
 
 log = logging.getLogger("companion.geometry")
 
@@ -212,13 +214,12 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     path, h, w, slots = argv[0], int(argv[1]), int(argv[2]), int(argv[3])
-    from .. import geometry
     with open(path, "r+b") as f:
         mm = mmap.mmap(f.fileno(), slots * _ARRAYS * h * w * 4)
     tables = _views(mm, h, w, slots)
-    scratch = geometry._Scratch((min(geometry._BLOCK_ROWS, h), w))
+    scratch = Scratch((min(BLOCK_ROWS, h), w))
     inp, out = sys.stdin.buffer, sys.stdout.buffer
-    geometry._phase_is_accurate()                  # its one-off check (25 ms) before the first frame, not in it
+    phase_is_accurate()                            # its one-off check (25 ms) before the first frame, not in it
     _send(out, ("ready",))
     while True:
         msg = _recv(inp)
@@ -227,9 +228,8 @@ def main(argv: list[str]) -> int:
         req_id, slot, intr, mount, roll, pitch, layout, cfg, halves = msg
         try:
             base, k100, r_band = tables[slot]
-            t = geometry._Tables(base, k100, r_band, geometry._nbins(cfg))
-            geometry._build(geometry._TableBuilder(intr, mount, roll, pitch, layout, cfg, t.nbins), scratch, t,
-                            halves)
+            t = Tables(base, k100, r_band, bins_per_element(cfg))
+            build_tables(TableBuilder(intr, mount, roll, pitch, layout, cfg, t.nbins), scratch, t, halves)
             reply = ("done", req_id, True, slot, "")
         except Exception as e:  # noqa: BLE001 - reported to the parent, which builds on its own
             reply = ("done", req_id, False, slot, f"{type(e).__name__}: {e}")
