@@ -72,8 +72,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .config import CameraConfig, FusionConfig, RangefinderConfig
-from .frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample, body_from_camera, level_from_body
+from ..config import CameraConfig, FusionConfig, RangefinderConfig
+from ..frame import Attitude, DepthFrame, Intrinsics, Mount, RangeSample, body_from_camera, level_from_body
 
 STATES = ("fused", "holding", "disagree", "unfused")
 
