@@ -214,7 +214,7 @@ def test_run_json_is_valid_json_with_the_whole_config(tmp_path):
 
 
 def test_frames_stored_raw_when_behind_read_back_the_same(tmp_path):
-    from companion.recorder import _FrameStore
+    from companion.recorder.frames import FrameStore as _FrameStore
     stats = {k: 0 for k in ("frames_stored", "frames_stored_raw", "frames_over_budget", "frame_files_removed",
                             "chunks_removed")}
     store = _FrameStore(tmp_path, 10 * MB, 0, stats)
