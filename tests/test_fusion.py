@@ -200,17 +200,17 @@ def test_fused_depth_within_2_percent_within_2_s(scale, offset_m):
     assert median_rel_error(res.frame.depth_m, z) < 0.5 * median_rel_error(cam, z)
 
 
-def _fit(scale: float, offset_m: float, depths_m, n_px: int, sigma_rel: float = 0.02) -> "fusion._Raw":
+def _fit(scale: float, offset_m: float, depths_m, n_px: int, sigma_rel: float = 0.02) -> "FrameFit":
     """A ground fit as _fit_scale reports it: exact (scale, offset) seen at ``depths_m``, with n_px
     independent pixels of relative noise sigma_rel spread over them."""
-    from companion import fusion
+    from companion.fusion.ground import FrameFit
     zp = np.repeat(np.asarray(depths_m, float), max(1, n_px // len(depths_m)))
     w = 1.0 / (sigma_rel * zp) ** 2
     zm = scale * zp + offset_m
     info = np.array([[np.sum(w * zp * zp), np.sum(w * zp)], [np.sum(w * zp), np.sum(w)]])
     vec = np.array([np.sum(w * zp * zm), np.sum(w * zm)])
-    return fusion._Raw(scale, offset_m, zp.size, sigma_rel, info, vec,
-                       float(np.sum(w * zp) / np.sum(w)), float(np.sum(w * zm) / np.sum(w)), float(1.0 / np.sum(w)))
+    return FrameFit(scale, offset_m, zp.size, sigma_rel, info, vec,
+                    float(np.sum(w * zp) / np.sum(w)), float(np.sum(w * zm) / np.sum(w)), float(1.0 / np.sum(w)))
 
 
 def test_filter_keeps_the_offset_when_the_ground_cannot_tell_it_from_the_scale():
@@ -220,13 +220,13 @@ def test_filter_keeps_the_offset_when_the_ground_cannot_tell_it_from_the_scale()
     f = ScaleFusion(FusionConfig(), RangefinderConfig())
     for i in range(30):
         f._advance(_fit(1.15 + 0.02 * (-1) ** i, 0.2, [3.0], 3000), None, i / 15)
-    est = f._est
+    est = f.filter.est
     assert abs(est.offset_m) < 0.05                      # the 0.2 m "offset" is not observable here
     assert est.scale * 3.0 + est.offset_m == pytest.approx(1.15 * 3.0 + 0.2, rel=0.01)
     # Ground over 1.5-6 m separates them, and the filter follows.
     for i in range(30, 120):
         f._advance(_fit(1.15, 0.05, [1.5, 3.0, 6.0], 3000), None, i / 15)
-    assert f._est.scale == pytest.approx(1.15, abs=0.01) and f._est.offset_m == pytest.approx(0.05, abs=0.02)
+    assert f.filter.est.scale == pytest.approx(1.15, abs=0.01) and f.filter.est.offset_m == pytest.approx(0.05, abs=0.02)
 
 
 def test_one_frame_with_many_pixels_does_not_outvote_the_filter():
@@ -237,9 +237,9 @@ def test_one_frame_with_many_pixels_does_not_outvote_the_filter():
     rng = np.random.default_rng(1)
     for i in range(60):
         f._advance(_fit(1.10 * (1 + 0.01 * rng.standard_normal()), 0.0, [2.0, 3.0, 4.5], 800), None, i / 15)
-    before = f._est.scale
+    before = f.filter.est.scale
     f._advance(_fit(1.10 * 1.04, 0.0, [2.0, 3.0, 4.5], 16000), None, 60 / 15)
-    assert abs(f._est.scale - before) < 0.006 * before
+    assert abs(f.filter.est.scale - before) < 0.006 * before
 
 
 @pytest.mark.parametrize("slope_deg", [-6.0, 4.0, 10.0])
@@ -292,7 +292,7 @@ def test_ground_mask_covers_floor_not_box_or_wall():
 def test_a_near_wall_does_not_pull_the_scale(scale):
     """Hovering 5 m from a wall that fills the far half of the ground window: the wall's base looks
     like ground seen with a smaller scale. Each frame's own estimate must stay on the ground's."""
-    from companion.fusion import _too_flat_for_ground
+    from companion.fusion.ground import _too_flat_for_ground
     world = World(5.0, [])
     rcfg = RangefinderConfig()
     mount = Mount(pitch_deg=-10.0, x_m=0.1)
@@ -375,7 +375,7 @@ def test_a_wall_with_unmatched_rows_is_still_not_ground():
     flatness test compared single pixels k rows apart, so a row with a hole k rows above or below went
     untested and counted as ground: 3 m from the wall, half the "ground" fitted was wall, 15-20 % short
     (raw scale 0.86-0.94 on a camera with the scale right, SITL yard demo)."""
-    from companion.fusion import _too_flat_for_ground
+    from companion.fusion.ground import _too_flat_for_ground
     rows, cols, base, k = 40, 60, 30, 2
     zp = np.repeat(np.linspace(6.0, 2.5, rows)[:, None], cols, axis=1)   # the level ground's depth
     zm = zp.copy()
@@ -390,7 +390,7 @@ def test_a_wall_with_unmatched_rows_is_still_not_ground():
 def test_a_fit_whose_ground_behaves_like_a_wall_is_recognised():
     """ln(measured / predicted) against ln(predicted): 0 on ground whatever the scale and a small
     offset, -1 on a wall (its depth does not grow with the ground's prediction)."""
-    from companion.fusion import _wall_like
+    from companion.fusion.ground import _wall_like
     rng = np.random.default_rng(2)
     zp = np.linspace(2.4, 4.5, 600)
     noise = np.exp(0.03 * rng.standard_normal(zp.size))
@@ -677,7 +677,7 @@ def _with_nan_and_inf(rng, shape, nan_frac):
 @pytest.mark.parametrize("nan_frac", [0.0, 0.3, 0.7, 1.0])
 def test_median_of_three_is_numpys_nanmedian(nan_frac):
     import warnings
-    from companion.fusion import _nanmedian3
+    from companion.fusion.robust import nanmedian3 as _nanmedian3
     rng = np.random.default_rng(int(10 * nan_frac))
     a, b, c = (_with_nan_and_inf(rng, (40, 50), nan_frac) for _ in range(3))
     with warnings.catch_warnings():
@@ -688,7 +688,7 @@ def test_median_of_three_is_numpys_nanmedian(nan_frac):
 
 @pytest.mark.parametrize("nan_frac", [0.0, 0.4, 0.9])
 def test_nanmedian3x3_only_where_asked_is_the_neighbourhood_median(nan_frac):
-    from companion.fusion import _nanmedian3x3
+    from companion.fusion.robust import nanmedian3x3 as _nanmedian3x3
     rng = np.random.default_rng(3)
     a = rng.normal(0.0, 1.0, (17, 23))                     # log depth: finite or NaN, never +-inf
     a[rng.random(a.shape) < nan_frac] = np.nan
@@ -722,7 +722,7 @@ def test_predicted_ground_depth_into_a_buffer_is_the_plain_formula():
 
 @pytest.mark.parametrize("corrected", [True, False])
 def test_ground_mask_is_the_tolerance_band_written_out(corrected):
-    from companion import fusion as fusion_mod
+    from companion.fusion.scale import Estimate
     rng = np.random.default_rng(7)
     z_pred = rng.uniform(0.5, 15.0, (360, 640)).astype(np.float32)
     z_pred[rng.random(z_pred.shape) < 0.1] = np.nan
@@ -730,7 +730,7 @@ def test_ground_mask_is_the_tolerance_band_written_out(corrected):
     depth[rng.random(depth.shape) < 0.1] = np.nan
     depth[rng.random(depth.shape) < 0.01] = np.inf
     f = ScaleFusion(FusionConfig(), RangefinderConfig(), CameraConfig())
-    est = fusion_mod._Estimate(scale=1.1, offset_m=0.03, confidence=0.8, t_s=0.0) if corrected else None
+    est = Estimate(scale=1.1, offset_m=0.03, confidence=0.8, t_s=0.0) if corrected else None
     scale, offset = (1.1, 0.03) if corrected else (1.0, 0.0)
     with np.errstate(invalid="ignore"):
         z = (depth - np.float32(offset)) / np.float32(scale)
@@ -745,7 +745,7 @@ def test_ground_mask_is_the_tolerance_band_written_out(corrected):
 
 
 def test_median_by_partial_sort_is_numpys_median():
-    from companion.fusion import _median
+    from companion.fusion.robust import median as _median
     rng = np.random.default_rng(5)
     for n in (1, 2, 3, 10, 11, 400, 401):
         for x in (rng.normal(size=n), np.round(rng.normal(size=n), 1)):
@@ -768,7 +768,7 @@ def test_a_dark_frame_is_refused_before_the_flatness_test_with_the_same_verdict(
 
 # --- the fit's fast helpers against what they replace -------------------------------------------
 def test_small_solve_is_lstsq_and_falls_back_where_singular():
-    from companion.fusion import _solve
+    from companion.fusion.robust import solve as _solve
     rng = np.random.default_rng(5)
     for n in (2, 3):
         for _ in range(50):
@@ -781,7 +781,7 @@ def test_small_solve_is_lstsq_and_falls_back_where_singular():
 
 
 def test_histogram_is_numpys_with_edges_including_the_ends():
-    from companion.fusion import _histogram
+    from companion.fusion.robust import histogram as _histogram
     rng = np.random.default_rng(6)
     edges = np.arange(-0.2323, 0.2323 + 0.005, 0.005)
     x = np.concatenate([rng.uniform(-0.25, 0.25, 3000), edges, [edges[-1], edges[0], -1.0, 1.0]])
@@ -807,7 +807,7 @@ def test_the_fit_reads_its_grid_off_the_full_plane_bit_for_bit():
 
 def test_small_solve_gives_lstsqs_answer_for_nearly_collinear_ground():
     """Points almost on one line: LU would return a huge, arbitrary plane where lstsq truncates."""
-    from companion.fusion import _solve
+    from companion.fusion.robust import solve as _solve
     x = np.linspace(-0.5, 0.5, 200)
     a = np.stack([x, 0.3 + 1e-9 * np.sin(40 * x), np.ones_like(x)], axis=1)   # ys nearly constant
     m, b = a.T @ a, a.T @ (0.7 + 0.1 * x)
@@ -815,7 +815,7 @@ def test_small_solve_gives_lstsqs_answer_for_nearly_collinear_ground():
 
 
 def test_weighted_normal_equations_are_the_matrix_products():
-    from companion.fusion import _weighted_normal
+    from companion.fusion.robust import weighted_normal as _weighted_normal
     rng = np.random.default_rng(9)
     x, y, q, w = rng.normal(size=500), rng.normal(size=500), rng.normal(size=500), rng.uniform(size=500)
     a = np.stack([x, y, np.ones(500)], axis=1)
@@ -828,7 +828,7 @@ def test_weighted_normal_equations_are_the_matrix_products():
 
 
 def test_relative_spread_is_numpys_percentiles_over_the_median():
-    from companion.fusion import _relative_spread
+    from companion.fusion.robust import relative_spread as _relative_spread
     rng = np.random.default_rng(10)
     for n in (1, 2, 3, 10, 11, 999, 4000):
         x = rng.lognormal(size=n)
@@ -839,7 +839,7 @@ def test_relative_spread_is_numpys_percentiles_over_the_median():
 def test_the_nine_input_sorting_network_sorts_everything():
     """By the 0-1 principle a comparator network that sorts all 512 inputs of 0s and 1s sorts all inputs."""
     import itertools
-    from companion.fusion import _sort9
+    from companion.fusion.robust import sort9 as _sort9
     zero_one = np.array(list(itertools.product((0.0, 1.0), repeat=9))).T        # 9 x 512
     assert np.array_equal(_sort9(zero_one), np.sort(zero_one, axis=0))
     rng = np.random.default_rng(12)
@@ -849,7 +849,7 @@ def test_the_nine_input_sorting_network_sorts_everything():
 
 
 def test_nanmedian3x3_is_numpys_nanmedian_of_each_neighbourhood():
-    from companion.fusion import _nanmedian3x3
+    from companion.fusion.robust import nanmedian3x3 as _nanmedian3x3
     rng = np.random.default_rng(13)
     a = rng.normal(size=(30, 41))
     a[rng.random(a.shape) < 0.6] = np.nan
@@ -867,7 +867,7 @@ def test_nanmedian3x3_is_numpys_nanmedian_of_each_neighbourhood():
 def test_flatness_verdicts_asked_for_are_those_of_the_whole_test(hole_frac, k):
     """The fit asks the flatness test only about measured cells; their verdicts (the edge rows', which
     copy rows k and -k-1, included) are exactly those of the test run on every cell."""
-    from companion.fusion import _too_flat_for_ground
+    from companion.fusion.ground import _too_flat_for_ground
     rng = np.random.default_rng(int(100 * hole_frac) + k)
     rows, cols = 48, 70
     zp = np.repeat(np.linspace(9.0, 1.5, rows)[:, None], cols, axis=1)
