@@ -11,7 +11,7 @@ camera's depth and on the simulator's exact depth of the same frame:
   ahead (ArduPilot keeps the minimum per 45-degree sector); its signed and absolute error relative
   to the truth, per band of the true forward distance (2-5 m, 5-10 m, 2-10 m).
 - **dangerous**: truth has an obstacle and the sent value is free, or farther than the truth by more
-  than ``max(10 %, 30 cm)`` -- the definition ``companion.evaluate`` scores sectors with
+  than ``max(10 %, 30 cm)`` -- the definition ``companion.evaluation`` scores sectors with
   (:func:`dangerous_mask` is that one definition).
 """
 

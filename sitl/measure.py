@@ -310,7 +310,7 @@ def fit_rate_flight(scale: float, offset_m: float, lux: float, fps: float = 100.
     depth, ground mask applied, against those of the true depth) for each."""
     import dataclasses
     from companion.config import CameraConfig, FusionConfig, ObstacleConfig, RangefinderConfig
-    from companion.commands.eval import SectorSums
+    from companion.evaluation.metrics import SectorSums
     from companion.fusion import ScaleFusion
     from companion.geometry import make_layout, obstacle_distances_cm
     frames = int(round(seconds * fps))

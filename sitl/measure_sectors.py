@@ -61,7 +61,7 @@ def middlebury_frames(split: str, lux: float, camera: str, draws: int = 2, seed:
     """The real Middlebury 2014 pairs at 640x360 (``split``: train or test -- never choose anything on
     the test scenes), darkened to ``lux`` by the low-light model and matched by ``camera``'s path:
     yields (SimDepthFrame with the ground-truth depth as truth_m, None)."""
-    from companion.benchmark import middlebury_640x360
+    from companion.commands.bench import middlebury_640x360
     from companion.datasets import find_set
     from companion.frame import Intrinsics, Mount
     from companion.stereo import StereoMatcher, disparity_to_depth, match_depth, unmatchable

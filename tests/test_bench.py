@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from companion import benchmark as bench, cli
-from companion.benchmark import full
+from companion import cli
+from companion.commands import bench
+from companion.commands.bench import full
 from companion.errors import ConfigError
 from sitl.dataset import MIDDLEBURY_TEST, MIDDLEBURY_TRAIN
 from tests.conftest import need_set

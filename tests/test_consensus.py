@@ -200,7 +200,8 @@ def test_at_range_the_fill_tolerance_is_the_matchers_disparity_noise():
 
 
 def test_on_a_real_low_light_scene_it_is_more_accurate_and_covers_more():
-    from companion.commands.eval import band_metrics, scene_sequences
+    from companion.commands.eval.scoring import scene_sequences
+    from companion.evaluation.metrics import band_metrics
     (name, seq), = scene_sequences(str(need_set("middlebury2014")), "scenes:Adirondack", 3.0, 1, 0, 0)
     sample = seq[0]
     raw = sample.frame.depth_m

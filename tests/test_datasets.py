@@ -253,7 +253,7 @@ def test_the_commands_read_data_through_the_resolver(tmp_path, monkeypatch, caps
     assert main(["eval", "--model", "none", "--data", "middlebury", "--screen-frames", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "companion data fetch --set middlebury2014" in err
-    from companion import benchmark as bench
+    from companion.commands import bench
     with pytest.raises(DataError, match="companion data fetch --set middlebury2014"):
         bench.run_bench(parts=("uvc",))
 

@@ -14,7 +14,7 @@ import onnxruntime
 import pytest
 import torch
 
-from companion.benchmark import bench_intrinsics
+from companion.commands.bench import bench_intrinsics
 from companion.config import EnhancerConfig
 from companion.enhance import LEARNED, LearnedEnhancer, make_enhancer, rules
 from companion.enhance.models import ARCHITECTURES, to_depth, to_inputs
@@ -169,7 +169,7 @@ def test_without_torch_the_learned_enhancers_run_on_onnxruntime(tmp_path):
     want, near = ref.enhance(frame).depth_m, near_keep_threshold(ref, frame)
     r = _without_torch(f"""
 import numpy as np
-from companion.benchmark import bench_intrinsics
+from companion.commands.bench import bench_intrinsics
 from companion.enhance import make_enhancer
 from companion.frame import DepthFrame
 z = np.load({str(tmp_path / 'f.npz')!r})

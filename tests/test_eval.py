@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from companion.cli import main
-from companion.commands.eval import BANDS, SectorSums, ScreenSums, band_metrics, compare_draws, window_mean
+from companion.evaluation.metrics import BANDS, SectorSums, ScreenSums, band_metrics, compare_draws, window_mean
 from tests.conftest import need_set
 
 
@@ -57,7 +57,7 @@ def test_sector_metrics_by_hand():
     near.add(np.array([400] + [unk] * 71, np.uint16), np.array([500] + [unk] * 71, np.uint16), max_cm)
     assert near.result()["false_obstacles"] == 1 and near.result()["dangerous"] == 0
     # The results table shows the count beside the rate: 3 of 5 sectors.
-    from companion.commands.eval import markdown_table
+    from companion.evaluation.tables import markdown_table
     bands = {k: {"absrel": None, "rmse": None, "delta125": None, "coverage": None, "pixels": 0} for k in BANDS}
     lines = markdown_table("t", [{"model": "x", "bands": bands, "sectors": r, "screen": [], "ms_per_frame": 1.0}])
     assert "| 60.0 (3) |" in lines[4] and "sectors with an obstacle in the truth: 5" in lines[-2]

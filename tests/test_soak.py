@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from companion.benchmark import rss_mb
+from companion.commands.bench import rss_mb
 from sitl.fake_autopilot import FakeAutopilot
 from tests.test_daemon import free_port
 from tests.test_process import run_dirs

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.benchmark import middlebury_640x360, subpixel_bias
+from companion.commands.bench import middlebury_640x360, subpixel_bias
 from companion.errors import SourceError
 from companion.stereo import MatcherParams, StereoMatcher, noise_sigma, refine_subpixel, textured
 from tests.conftest import need_set

@@ -151,7 +151,7 @@ def check_export(path: Path, arch: str, model, width: int, height: int) -> dict:
     import onnx
     import torch
     from sitl.simple_world import SimpleWorld
-    from ..benchmark import bench_intrinsics
+    from .bench import bench_intrinsics
     from ..enhance import fast
     onnx.checker.check_model(str(path))
     # onnx's reference evaluator is pure Python: it checks at 1/4 size (the axes are dynamic).

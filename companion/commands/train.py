@@ -191,7 +191,7 @@ def calibrate_bands(arch: str, model, data: TrainData, device, log=print) -> dic
     """
     import torch
     from ..enhance.models import BAND_EDGES_M, to_depth, to_inputs
-    from .eval import BANDS, BandSums
+    from ..evaluation.metrics import BANDS, BandSums
     cands = ("raw", *THRESHOLDS)
     sums = {b: {c: BandSums() for c in cands} for b in BANDS}
     model.eval()
@@ -366,7 +366,7 @@ def model_card(summary: dict, args) -> str:
     lines = [f"# Model card: `{summary['model']}`", "",
              f"- file: `{summary['file']}`, sha256 `{summary['sha256']}`",
              f"- parameters: {summary['parameters']}",
-             f"- produced by: `nice -n 10 {cmd}`" if cmd else "- produced by: companion.train.train()",
+             f"- produced by: `nice -n 10 {cmd}`" if cmd else "- produced by: companion.commands.train.train()",
              f"- epochs: {summary['epochs']} x {summary['steps_per_epoch']} batches of {summary['batch']} crops "
              f"{summary['crop']}, Adam lr {summary['lr']} (x0.9 per epoch), seed {summary['seed']}, "
              f"device {summary['device']}, {summary['train_time_s']} s",
@@ -383,7 +383,7 @@ def model_card(summary: dict, args) -> str:
                      f"{h['raw_absrel']:.4f} | {h['raw_coverage']:.3f} |")
     calib = summary.get("calibration")
     if calib:
-        from .eval import BANDS
+        from ..evaluation.metrics import BANDS
         lines += ["", "## Output rules per distance band, calibrated on the validation images", "",
                   "Per band (by output depth): a confidence threshold, or `raw` = the measurements unchanged. "
                   "A threshold is used only where, on validation, it had AbsRel <= raw and coverage >= raw "

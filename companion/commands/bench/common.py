@@ -14,8 +14,8 @@ def environment() -> dict:
     """What the numbers were measured on: CPU, cores, threads, load, versions, git commit."""
     import cv2
     import torch
-    from ..enhance.fast import cpu_has_bf16, cpu_info
-    from ..realtime import allocator_state
+    from ...enhance.fast import cpu_has_bf16, cpu_info
+    from ...realtime import allocator_state
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
@@ -77,7 +77,7 @@ def stats_ms(values) -> dict:
 
 def bench_intrinsics(width: int, height: int):
     from sitl.simple_world import ZED_640x360
-    from ..frame import Intrinsics
+    from ...frame import Intrinsics
     k = ZED_640x360
     s = width / 640.0
     return Intrinsics(fx=k.fx * s, fy=k.fy * s, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width,
@@ -87,7 +87,7 @@ def bench_intrinsics(width: int, height: int):
 def prerender(width: int, height: int, n: int = 32, fps: float = 100.0):
     """``n`` simple-world depth frames (float32 HxW metres) and one textured grey pair (uint8)."""
     from sitl.simple_world import SimpleWorld
-    from ..enhance.fast import check_frame
+    from ...enhance.fast import check_frame
     world = SimpleWorld(bench_intrinsics(width, height))
     depths = [world.camera_depth_m(i / fps, i) for i in range(n)]
     _, left, right = check_frame(height, width)
@@ -105,7 +105,7 @@ class PrerenderedSource:
 
     def __init__(self, intrinsics, depths, left=None, right=None, fps: float = 100.0, clock=time.monotonic,
                  mount=None, sleep=time.sleep):
-        from ..frame import Mount
+        from ...frame import Mount
         self.intrinsics, self.depths, self.left, self.right = intrinsics, depths, left, right
         self.period_s, self.clock, self.sleep = 1.0 / fps, clock, sleep
         self.mount = mount or Mount(x_m=0.1)
@@ -116,7 +116,7 @@ class PrerenderedSource:
         self._next_s = self.clock()
 
     def read(self, timeout_s: float):
-        from ..frame import DepthFrame
+        from ...frame import DepthFrame
         wait = self._next_s - self.clock()
         if wait > timeout_s:
             self.sleep(timeout_s)

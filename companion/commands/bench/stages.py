@@ -12,9 +12,9 @@ from .common import prerender, stats_ms
 
 
 def bench_geometry(width: int, height: int, repeats: int = 200) -> dict:
-    from ..config import ObstacleConfig
-    from ..frame import Mount
-    from .. import geometry
+    from ...config import ObstacleConfig
+    from ...frame import Mount
+    from ... import geometry
     intr, depths, _, _ = prerender(width, height, n=4)
     cfg = ObstacleConfig()
     mount = Mount(x_m=0.1)
@@ -79,8 +79,8 @@ def middlebury_640x360(root: Path, scenes=None):
 def uvc_params(**override):
     """MatcherParams exactly as UvcSource builds them from the default camera config."""
     import dataclasses
-    from ..config import CameraConfig
-    from ..sources.uvc import matcher_params
+    from ...config import CameraConfig
+    from ...sources.uvc import matcher_params
     cam = dataclasses.replace(CameraConfig(), **override)
     return cam, matcher_params(cam)
 
@@ -99,7 +99,7 @@ def bench_uvc(root: Path, repeats: int = 20, variants=(("default", {}), ("subpix
                                                          ("bm", {"stereo_matcher": "bm"}),
                                                          ("match_scale=2", {"match_scale": 2}))) -> dict:
     import cv2
-    from ..stereo import StereoMatcher
+    from ...stereo import StereoMatcher
     scenes = list(middlebury_640x360(root))
     if not scenes:
         return {"error": f"no Middlebury TRAIN scenes under '{root}' (--middlebury DIR)"}
@@ -161,7 +161,7 @@ def _await_table_process(shape: tuple[int, int], timeout_s: float = 10.0) -> Non
     """Start the geometry's table process for ``shape`` (as make_pipeline does) and wait up to
     ``timeout_s`` for it: in flight it has been running since start-up, so its own start (0.3 s of a
     core) is not the path's cost."""
-    from .. import geometry
+    from ... import geometry
     geometry.start_table_process(shape)
     deadline = time.monotonic() + timeout_s
     while geometry.ahead_state()["where"] == "thread" and time.monotonic() < deadline:
@@ -180,10 +180,10 @@ def bench_fusion(width: int, height: int, lux_levels=FUSION_LUX, frames: int = 1
     flight with the ground in view, which the full part's scene does not show.
     Rendering is not timed; each pass starts a fresh filter."""
     from sitl.measure import fusion_inputs
-    from .. import geometry
-    from ..config import CameraConfig, FusionConfig, RangefinderConfig, load_config
-    from ..daemon import make_pipeline
-    from ..fusion import ScaleFusion
+    from ... import geometry
+    from ...config import CameraConfig, FusionConfig, RangefinderConfig, load_config
+    from ...daemon import make_pipeline
+    from ...fusion import ScaleFusion
     out = {"scene": "yard flight (sitl.measure.fusion_inputs), camera scale 1.10", "frames": frames,
            "passes": passes, "rated": {"fps": fps, "fit_hz": fit_hz}, "lux": {}}
 

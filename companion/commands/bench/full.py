@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from ..errors import ModelError
+from ...errors import ModelError
 from .common import PrerenderedSource, prerender, rss_mb, stats_ms
 
 
@@ -22,8 +22,8 @@ def _free_port() -> int:
 def resolve_enhancer(name: str, weights_dir: str) -> tuple[str, str | None]:
     """(enhancer name to run, note). 'default' resolves through the model manifest; when no model is
     shipped yet the bench says so and runs 'none' instead of failing."""
-    from ..config import EnhancerConfig
-    from ..enhance import default_name
+    from ...config import EnhancerConfig
+    from ...enhance import default_name
     if name != "default":
         return name, None
     try:
@@ -62,11 +62,11 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     ``hover`` the fake reports a position at 0 m/s (LOCAL_POSITION_NED), so the vehicle is known still
     and ``consensus`` runs its hover stage on every frame."""
     from sitl.fake_autopilot import FakeAutopilot, sine_pitch
-    from ..config import load_config
-    from .. import geometry
-    from ..daemon import Daemon, make_pipeline
-    from ..link import MavlinkLink
-    from ..sources import open_range_source
+    from ...config import load_config
+    from ... import geometry
+    from ...daemon import Daemon, make_pipeline
+    from ...link import MavlinkLink
+    from ...sources import open_range_source
 
     port = _free_port()
     over = {"camera.source": "sim", "camera.resolution": "640x360", "rangefinder.source": "sim",
@@ -208,6 +208,6 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
 def _tables_ahead() -> dict:
     """Where the geometry builds its tables ahead, with the worker's resident size when it is a process
     (not in the daemon's RSS above)."""
-    from .. import geometry
+    from ... import geometry
     state = geometry.ahead_state()
     return {**state, "rss_mb": rss_mb(state["pid"]) if state["pid"] is not None else None}

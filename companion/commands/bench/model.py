@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from ..errors import ModelError
+from ...errors import ModelError
 from .common import prerender, stats_ms
 
 
@@ -14,10 +14,10 @@ def load_paper_depth(weights_dir: str):
     """(model, weights note): the shipped paper-depth weights, or seeded untrained ones when none ship."""
     import torch
     from torch import nn
-    from ..config import EnhancerConfig
-    from ..enhance import weights_folder
-    from ..enhance.models import PaperDepth
-    from ..enhance.weights import load_weights, read_manifest
+    from ...config import EnhancerConfig
+    from ...enhance import weights_folder
+    from ...enhance.models import PaperDepth
+    from ...enhance.weights import load_weights, read_manifest
     model = PaperDepth()
     folder = weights_folder(EnhancerConfig(weights_dir=weights_dir))
     try:
@@ -90,7 +90,7 @@ def roofline(model, height: int, width: int, eager_ms: float, fast_ms: float) ->
 def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) -> dict:
     """Eager fp32 vs the chosen fast backend for paper-depth, alternating calls in this process."""
     import torch
-    from ..enhance import fast
+    from ...enhance import fast
     model, note = load_paper_depth(weights_dir)
     device = torch.device("cpu")
     t = time.perf_counter()
@@ -125,9 +125,9 @@ def bench_model(width: int, height: int, weights_dir: str, repeats: int = 30) ->
         cf.append((c2 - c1) * 1e3)
     se, sf = stats_ms(te), stats_ms(tf)
     # The whole enhance() call (inputs, model, confidence, threshold) both ways, for the record.
-    from ..config import EnhancerConfig
-    from ..enhance import LearnedEnhancer
-    from ..frame import DepthFrame, Mount
+    from ...config import EnhancerConfig
+    from ...enhance import LearnedEnhancer
+    from ...frame import DepthFrame, Mount
     cfg_e = EnhancerConfig(device="cpu", backend="eager")
     enh_e = LearnedEnhancer("paper-depth", cfg_e, model=model)
     enh_f = LearnedEnhancer("paper-depth", EnhancerConfig(device="cpu", backend=chosen.name), model=model)

@@ -6,8 +6,8 @@ import os
 import time
 from pathlib import Path
 
-from ..datasets import find_set
-from ..errors import ConfigError, DataError
+from ...datasets import find_set
+from ...errors import ConfigError, DataError
 from .common import environment, host_speed
 from .full import bench_full, resolve_enhancer
 from .model import bench_model
