@@ -1,6 +1,7 @@
-"""The ``companion`` subcommands, one module each, apart from the daemon's stages.
+"""The ``companion`` subcommands, apart from the daemon's stages: one module per command, or a package
+where the command's own code drives the simulator (``bench``, ``eval``).
 
-Each module exposes ``configure_parser(parser)`` and ``run(args) -> int`` and is
-a thin shell over library code elsewhere in ``companion`` (or ``sitl``);
-``companion.cli`` wires them and imports one only when its command runs.
+Each exposes ``configure_parser(parser)`` and ``run(args) -> int`` over library code (``companion.logs``,
+``companion.evaluation``, the daemon's modules, ``sitl``); ``companion.cli`` wires them and imports one
+only when its command runs. Only here and in ``companion/sources/`` may ``companion`` import ``sitl``.
 """
