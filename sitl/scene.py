@@ -36,7 +36,8 @@ Scene file (TOML; JSON with the same keys also works)::
 Texture kinds: ``noise`` (1/f^beta, seed, beta), ``checker``, ``bricks``, ``stripes``, ``flat``,
 ``image`` (``path`` to a real 8-bit image, e.g. one from the real data sets of docs/data.md, tiled ``size_m`` wide; a
 relative path is relative to the scene file). Every tile repeats every ``size_m``; ``periodic = false``
-(``noise`` and ``image``) makes the pattern never repeat, as grass or concrete does not.
+(``noise`` and ``image``) makes the pattern never repeat, as grass or concrete does not; for ``bricks`` it
+gives every brick of the wall its own tone, as fired bricks have (the mortar grid stays regular).
 """
 
 from __future__ import annotations
@@ -69,15 +70,19 @@ _HALF_SQRT2 = np.float32(math.sqrt(0.5))                                  # keep
 class Texture:
     """A pattern in [-1, 1], ``size_m`` metres per tile, with blurred levels for distance.
 
-    The tile repeats every ``size_m``. With ``periodic`` False (``noise`` and ``image`` only) a second
-    copy, rotated and at 1/1.618 the scale, is added: two incommensurate periods never line up, so the
-    sum does not repeat and a matcher cannot lock onto the next tile (docs/simulation.md, "Limits")."""
+    The tile repeats every ``size_m``. With ``periodic`` False a ``noise`` or ``image`` texture adds a
+    second copy, rotated and at 1/1.618 the scale: two incommensurate periods never line up, so the
+    sum does not repeat and a matcher cannot lock onto the next tile (docs/simulation.md, "Limits").
+    Non-periodic ``bricks`` keep the tile's mortar grid (``levels`` then hold the grid alone) and
+    draw each brick's tone from a hash of its row and column on the whole wall."""
 
     kind: str
     size_m: float
     contrast: float
     levels: list[np.ndarray] = field(repr=False)
     periodic: bool = True
+    brick_rows: int = 0           # non-periodic bricks: courses per tile
+    seed: int = 0
 
     def sample(self, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
         """Pattern value at surface coordinates (metres), filtered for a pixel footprint (metres)."""
@@ -86,11 +91,33 @@ class Texture:
         u, v, footprint = u_m.reshape(-1), v_m.reshape(-1), footprint_m.reshape(-1)
         scale = TEX_PX / self.size_m
         out = self._lookup(u * np.float32(scale), v * np.float32(scale), footprint * scale)
-        if not self.periodic:
+        if self.brick_rows:
+            out = out + self._brick_tones(u, v, footprint, out)
+        elif not self.periodic:
             a = np.float32(scale / _GOLDEN)
             out = (out + self._lookup((_COS * u - _SIN * v) * a + np.float32(37.3),
                                       (_SIN * u + _COS * v) * a + np.float32(91.7), footprint * a)) * _HALF_SQRT2
         return out.reshape(u_m.shape)
+
+    def _brick_tones(self, u_m: np.ndarray, v_m: np.ndarray, footprint_m: np.ndarray, grid: np.ndarray) -> np.ndarray:
+        """Each brick's own tone (the periodic tile's jitter, +-0.3), on the brick part of a pixel.
+
+        The brick is found as the tile draws it: course = floor(v / course height), column =
+        floor(u / brick width + half a brick on odd courses). The mortar grid's filtered value ``grid`` gives
+        the share of the pixel that is brick; a pixel wider than about a course averages many tones,
+        so the tone fades out between half a course and one and a half."""
+        course_m = self.size_m / self.brick_rows
+        course = np.floor(v_m / np.float32(course_m)).astype(np.int64)
+        column = np.floor(u_m / np.float32(2.0 * course_m) + 0.5 * (course & 1)).astype(np.int64)
+        h = (course * 0x9E3779B1 + column * 0x85EBCA77 + self.seed * 0xC2B2AE3D) & 0xFFFFFFFF
+        for mult in (0x2C1B3C6D, 0x297A2D39):          # integer mixing: neighbouring bricks uncorrelated
+            h ^= h >> 15
+            h = (h * mult) & 0xFFFFFFFF
+        h ^= h >> 15
+        jitter = (h.astype(np.float64) * (0.6 / 2.0 ** 32) - 0.3).astype(np.float32)
+        brick_share = np.clip((grid + 1.0) / (1.0 + _BRICK), 0.0, 1.0)
+        fade = np.clip(1.5 - footprint_m / np.float32(course_m), 0.0, 1.0)
+        return (jitter * brick_share * fade).astype(np.float32)
 
     def _lookup(self, x_tex: np.ndarray, y_tex: np.ndarray, footprint_tex: np.ndarray) -> np.ndarray:
         """Bilinear lookup at texel coordinates (1-D), in the blurred level that fits the footprint."""
@@ -118,6 +145,9 @@ def _remap_wrap(tile: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return res.reshape(-1)[:n]
 
 
+_BRICK = 0.4            # a brick's mean pattern value (mortar is -1)
+
+
 def _pattern(spec: dict, where: str, base_dir: Path | None = None) -> np.ndarray:
     kind = spec.get("kind", "noise")
     n = TEX_PX
@@ -142,10 +172,12 @@ def _pattern(spec: dict, where: str, base_dir: Path | None = None) -> np.ndarray
         row = np.floor(yy * rows)
         shifted = xx * rows / 2 + 0.5 * (row % 2)
         mortar = (np.abs(yy * rows - np.round(yy * rows)) < 0.06) | (np.abs(shifted - np.round(shifted)) < 0.03)
+        if spec.get("periodic", True) is False:
+            return np.where(mortar, -1.0, _BRICK)        # the grid alone; Texture adds each brick's tone
         rng = np.random.default_rng(int(spec.get("seed", 0)))
         jitter = rng.uniform(-0.3, 0.3, (rows, rows + 1))[row.astype(int) % rows,
                                                         np.floor(shifted).astype(int) % (rows + 1)]
-        return np.where(mortar, -1.0, 0.4 + jitter)
+        return np.where(mortar, -1.0, _BRICK + jitter)
     if kind == "flat":
         return np.zeros((n, n))
     if kind == "image":
@@ -173,15 +205,19 @@ def make_texture(spec: dict | None, where: str = "texture", base_dir: Path | Non
     periodic = spec.get("periodic", True)
     if not isinstance(periodic, bool):
         raise DataError(f"{where}: periodic = {periodic!r}: must be true or false")
-    if not periodic and kind not in ("noise", "image"):
-        raise DataError(f"{where}: periodic = false is for kind 'noise' or 'image', not {kind!r}")
+    if not periodic and kind not in ("noise", "image", "bricks"):
+        raise DataError(f"{where}: periodic = false is for kind 'noise', 'image' or 'bricks', not {kind!r}")
     levels = [base]
     for k in range(1, MIP_LEVELS):
         sigma = 0.5 * 2 ** k
         pad = int(min(TEX_PX // 2, math.ceil(3 * sigma)))      # wrap so the blurred tile still tiles
         wide = np.pad(base, pad, mode="wrap")
         levels.append(np.ascontiguousarray(cv2.GaussianBlur(wide, (0, 0), sigma)[pad:-pad, pad:-pad]))
-    return Texture(kind, size_m, float(spec.get("contrast", 0.6)), levels, periodic)
+    rows = int(spec.get("rows", 8)) if kind == "bricks" and not periodic else 0
+    if rows and rows % 2:
+        raise DataError(f"{where}: rows = {rows}: non-periodic bricks need an even number of courses per tile")
+    return Texture(kind, size_m, float(spec.get("contrast", 0.6)), levels, periodic, rows,
+                   int(spec.get("seed", 0)))
 
 
 # ------------------------------------------------------------------------------------------- primitives

@@ -210,8 +210,50 @@ def test_periodic_false_textures_do_not_repeat_and_bad_values_name_the_key():
         assert 0.7 < free.sample(u, v, fp).std() / tiled.sample(u, v, fp).std() < 1.3   # same contrast
     with pytest.raises(DataError, match="periodic = 'no'"):
         make_texture({"kind": "noise", "periodic": "no"}, "primitive 0 (wall) texture")
-    with pytest.raises(DataError, match="primitive 0 .wall. texture: periodic = false is for kind 'noise' or 'image', not 'bricks'"):
-        make_texture({"kind": "bricks", "periodic": False}, "primitive 0 (wall) texture")
+    with pytest.raises(DataError, match="primitive 0 .wall. texture: periodic = false is for kind 'noise', 'image' or 'bricks', not 'checker'"):
+        make_texture({"kind": "checker", "periodic": False}, "primitive 0 (wall) texture")
+    with pytest.raises(DataError, match="primitive 0 .wall. texture: rows = 7: non-periodic bricks need an even number"):
+        make_texture({"kind": "bricks", "rows": 7, "periodic": False}, "primitive 0 (wall) texture")
+
+
+def test_non_periodic_bricks_keep_the_mortar_grid_and_give_each_brick_its_own_tone():
+    spec = {"kind": "bricks", "size_m": 2.4, "rows": 12, "seed": 32}
+    tiled, free = make_texture(spec), make_texture({**spec, "periodic": False})
+    # brick centres (course 0.2 m, brick 0.4 m; odd courses shifted by half a brick), 3 tiles wide
+    course = np.arange(36)
+    v = (course + 0.5) * 0.2
+    u = np.arange(18)[None, :] * 0.4 + 0.2 - 0.2 * (course[:, None] % 2)
+    v = np.broadcast_to(v[:, None], u.shape).astype(np.float32)
+    u = u.astype(np.float32)
+    fp = np.full(u.shape, 0.004, np.float32)
+    t, f = tiled.sample(u, v, fp), free.sample(u, v, fp)
+    assert np.allclose(tiled.sample(u + 2.4, v, fp), t, atol=1e-3)       # the tile repeats every 2.4 m
+    assert np.corrcoef(free.sample(u + 2.4, v, fp).ravel(), f.ravel())[0, 1] < 0.3
+    assert 0.7 < f.std() / t.std() < 1.3 and abs(f.mean() - t.mean()) < 0.05   # the same tones, drawn anew
+    mortar_u = np.float32(0.4) * np.arange(1, 12, dtype=np.float32)             # vertical joints of course 0
+    mortar = free.sample(mortar_u, np.full(11, 0.1, np.float32), np.full(11, 0.004, np.float32))
+    assert np.allclose(mortar, -1.0, atol=0.05)                                  # the grid is unchanged
+    far = free.sample(u, v, np.full(u.shape, 0.5, np.float32))                   # a pixel over 2 courses
+    assert far.std() < 0.05 * f.std() + 1e-3                                     # averages the tones out
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_a_brick_wall_12_m_away_aliases_only_when_its_bricks_repeat(periodic):
+    """The yard's wall: 2.4 m tiles of bricks, 53 px at 12 m. Tiled, SGBM matches part of it one tile
+    off in the dark (the 0.56 m phantom on the yard's pad); with every brick's own tone it does not."""
+    scene = _scene({"kind": "plane", "point": [12, 0, 0], "normal": [-1, 0, 0], "reflectance": 0.45,
+                    "texture": {"kind": "bricks", "size_m": 2.4, "contrast": 0.55, "rows": 12, "seed": 32,
+                                "periodic": periodic}})
+    cam = StereoCamera(scene)
+    fb = cam.intrinsics.fx * cam.intrinsics.baseline_m
+    frame = cam.capture(VehicleState(0.0, (0.0, 0.0, -1.0)), 0.0, 3.0, np.random.default_rng(0))
+    ok = np.isfinite(frame.depth_m) & np.isfinite(frame.truth_m)
+    err_px = fb / frame.depth_m[ok] - fb / frame.truth_m[ok]
+    aliased = np.abs(err_px - cam.intrinsics.fx * 2.4 / 12.0) < 2.0
+    if periodic:
+        assert aliased.mean() > 0.05
+    else:
+        assert aliased.sum() == 0 and (np.abs(err_px) > 3.0).mean() < 0.002 and ok.mean() > 0.5
 
 
 @pytest.mark.parametrize("periodic", [True, False])

@@ -84,12 +84,12 @@ def test_a_recorded_scenario_inspects_and_replays_identically(tmp_path):
     counts = {m["type"]: m["count"] for m in s["messages"]}
     assert counts["OBSTACLE_DISTANCE"] > 20 and counts["DISTANCE_SENSOR"] > 100 and counts["HEARTBEAT"] >= 2
     od = next(m for m in s["messages"] if m["type"] == "OBSTACLE_DISTANCE")
-    # 15 Hz on the simulated clock (the wall clock runs 3-5x slower). At 640x360 on the yard pad the
-    # brick wall's alias (0.55 m) keeps ArduPilot from arming: the run stays on the pad for its 2.5 s
-    # (docs/simulation.md, "Landed start, pre-arm and back-away"); what is recorded replays all the same.
-    assert outcome["arm_refused"]["armed_after_s"] is None
-    assert outcome["arm_refused"]["last_text"].startswith("PreArm: Proximity ")
-    assert abs(od["rate_hz"] - outcome["frames"] / 2.5) < 2.0 and outcome["frames"] <= 38
+    # 15 Hz on the simulated clock (the wall clock runs 3-5x slower). ArduPilot's pre-arm check passes
+    # at the first attempt on the yard's pad (its wall's bricks no longer repeat: docs/simulation.md,
+    # "Non-periodic bricks"); the 2.5 s count from the take-off, so the run is longer than that.
+    assert outcome["arm_refused"]["armed_after_s"] == 1.0 and outcome["arm_refused"]["count"] == 0
+    assert abs(od["rate_hz"] - outcome["frames"] / outcome["sim_time_s"]) < 2.0
+    assert outcome["frames"] <= 15 * outcome["sim_time_s"] + 1
     result = replay_run(run)
     assert result.frames_replayed == outcome["frames"] and result.holes == []
     _against, reports = check(result, set(), {})

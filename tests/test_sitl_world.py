@@ -1,7 +1,7 @@
 """`companion sitl` in a rendered world: the vehicle is where the autopilot's telemetry says (its local
 frame starting on the pad), the fake arms on the pad, takes off and flies at the wall in real time
 over UDP, and its avoidance, fed by our OBSTACLE_DISTANCE from low-light stereo, must stop it at the
-margin -- or, for ArduPilot, its pre-arm check refuses to arm at all."""
+margin; ArduPilot's pre-arm proximity check must pass on the pad."""
 
 from __future__ import annotations
 
@@ -110,24 +110,25 @@ def _sitl(tmp_path, *args) -> tuple[dict, str]:
     return json.loads(out.read_text()), proc.stdout
 
 
-def test_sitl_on_the_yard_pad_ardupilot_refuses_to_arm_for_the_brick_walls_alias(tmp_path):
+def test_sitl_on_the_yard_pad_ardupilot_arms_and_stops_at_the_brick_wall(tmp_path):
     """The default `companion sitl` (issue 36): the vehicle stands on the pad 12 m before the brick
-    wall, its camera 0.2 m up; the laser and the pad rule take the ground out, but at 3 lux the
-    matcher aliases the wall's bricks (period 264 x 2.4 / 12 = 53 px, inside the 64-px search) to
-    0.55 m in nearly every frame, and ArduPilot's pre-arm check refuses: the truth of this scene
-    (docs/simulation.md, "Landed start, pre-arm and back-away"). Nothing flies, nothing is violated."""
+    wall, its camera 0.2 m up, at 3 lux. The laser and the pad rule take the ground out, and the wall's
+    bricks each have their own tone (a tiled wall was aliased to 0.55 m from the pad, and ArduPilot
+    refused to arm: docs/simulation.md, "Non-periodic bricks"), so ArduPilot's pre-arm check passes
+    as soon as the first message has arrived; it takes off and its avoidance holds it off the wall."""
     summary, stdout = _sitl(tmp_path)
     flight = summary["autopilot"]["flight"]
     print(flight)
-    assert flight["armed"] is False and flight["landed_state"] == 1
+    assert flight["armed"] and flight["landed_state"] == 2
     refused = flight["arm_refused"]
-    assert refused["armed_after_s"] is None and refused["count"] >= 10
-    assert refused["last_text"].startswith("PreArm: Proximity ") and refused["last_text"].endswith("m (want > 0.6m)")
-    assert float(refused["last_text"].split(", ")[1].split("m")[0]) > 0.45   # the alias, not the ground under the nose
-    assert not flight["collided"] and flight["pos_ned"][:2] == [0.0, 0.0]
+    assert refused["armed_after_s"] is not None and refused["armed_after_s"] <= 4.0
+    for text in (refused["first_text"], refused["last_text"]):
+        assert text is None or not text.startswith("PreArm: Proximity ")     # never refused for a near reading
+    assert not flight["collided"] and flight["min_clearance_m"] > 1.2
+    assert flight["pos_ned"][0] > 5.0                                           # it flew toward the wall
     assert summary["autopilot"]["violations"] == []
     assert summary["companion"]["frames"] > 20 and summary["companion"]["errors"] == {}
-    assert "flight: NEVER ARMED" in stdout
+    assert "flight: armed after" in stdout
 
 
 def test_sitl_px4_takes_off_from_the_yard_and_stops_at_the_wall(tmp_path):
