@@ -135,6 +135,14 @@ class Daemon:
         with self._send_lock:
             return bool(self.link.send(name, **kwargs))
 
+    def on_landed_state(self, landed_state: int, _t_s: float = 0.0) -> None:
+        """EXTENDED_SYS_STATE from the link's thread: landed, the pad's ground is no obstacle."""
+        with self._core_lock:                 # the core's state; recorded in the order replay repeats
+            now = self.clock()
+            if self.recorder is not None:
+                self.recorder.input_landed(landed_state, now)
+            self.pipeline.on_landed_state(landed_state, now)
+
     def _attitude_at(self, t_s: float) -> Attitude | None:
         return self.link.attitude_at(t_s)
 
@@ -377,7 +385,9 @@ def build(cfg: Config, recorder=None, clock=time.monotonic, world=None, mode: st
             recorder.event("start_failed", clock(), error=str(exc))
             recorder.close()
         raise
-    return Daemon(cfg, pipeline, link, depth, rng, recorder, clock)
+    daemon = Daemon(cfg, pipeline, link, depth, rng, recorder, clock)
+    link.watch_landed_state(daemon.on_landed_state)     # ON_GROUND: the pad rule (pipeline.py)
+    return daemon
 
 
 def status_line(d: Daemon) -> None:

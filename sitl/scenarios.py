@@ -248,6 +248,8 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
         t = T0_S + k * PHYSICS_DT_S
         if t >= next_landed_s - 1e-9:  # the autopilot's EXTENDED_SYS_STATE at 1 Hz
             next_landed_s += 1.0
+            if recorder is not None:
+                recorder.input_landed(phase, t)
             pipeline.on_landed_state(phase, t)
         # Laser (50 Hz = physics rate).
         sample = to_range_sample(lidar.measure(state, t), r.min_cm, r.max_cm, r.orientation, r.sensor_id)

@@ -145,3 +145,31 @@ def test_pad_mask_takes_ground_and_too_close_ground_but_not_what_stands_on_it():
     above_ground = face & ((v - INTR.cy) / INTR.fy * 1.0 < 0.2 - 0.06)   # face pixels 6 cm above the ground
     assert above_ground.sum() > 1000 and not mask[above_ground].any()
     assert not mask[np.isnan(z)].any()
+
+
+def test_the_daemon_hears_extended_sys_state_records_it_and_replays_it(tmp_path):
+    """The onboard path: the daemon asks the autopilot for EXTENDED_SYS_STATE over real UDP, gives
+    ON_GROUND (the fake stands on its pad, disarmed) to the pipeline's pad rule, records each one as
+    an input, and `companion replay` repeats them in order: identical messages."""
+    import json
+    from companion.daemon import build, open_recorder
+    from companion.logs.replay import check, replay_run
+    from sitl.fake_autopilot import FakeAutopilot, Leg
+    from tests.test_daemon import free_port, run_daemon, sim_cfg
+    port = free_port()
+    cfg = sim_cfg(port, **{"log.enabled": True, "log.dir": str(tmp_path)})
+    with FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour="ardupilot", takeoff_height_m=1.5,
+                       mission=[Leg(10.0, 1.0)], mission_autostart=False) as fake:
+        recorder = open_recorder(cfg, ["test"], "run")
+        daemon = build(cfg, recorder=recorder)
+        run_daemon(daemon, 3.5)
+        asked = [m for _, m in fake.messages("COMMAND_LONG") if m.command == 511 and int(m.param1) == 245]
+    assert asked and asked[0].param2 == pytest.approx(1e6)      # MAV_CMD_SET_MESSAGE_INTERVAL, 1 Hz
+    (run,) = tmp_path.iterdir()
+    records = [json.loads(x) for x in (run / "pipeline.jsonl").read_text().splitlines()]
+    landed = [r for r in records if r["k"] == "landed"]
+    assert len(landed) >= 2 and {r["landed_state"] for r in landed} == {1}    # MAV_LANDED_STATE_ON_GROUND
+    result = replay_run(run)
+    assert result.frames_replayed > 20
+    _against, reports = check(result, set(), {})
+    assert all(r.ok for r in reports), [(r.kind, r.missing, r.extra, r.differences[:3]) for r in reports]

@@ -317,6 +317,10 @@ def _replay(run_dir, info, cfg, records, frames, frame_recs, start, skipped, war
             if recorder is not None:
                 recorder.input_range(sample, rec["now_s"], rec.get("time_boot_ms"))
             emit("DISTANCE_SENSOR", pipeline.on_range(sample, rec["now_s"], rec.get("time_boot_ms")), rec["now_s"])
+        elif k == "landed":              # state, not output: applied before the first replayed frame too
+            if recorder is not None:
+                recorder.input_landed(rec["landed_state"], rec["now_s"])
+            pipeline.on_landed_state(rec["landed_state"], rec["now_s"])
         elif k == "tick":
             if not started:
                 continue

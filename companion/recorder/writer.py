@@ -208,6 +208,11 @@ class RunRecorder:
         with self._lock:
             self._put(("pipe", {"k": "tick", "now_s": now_s}))
 
+    def input_landed(self, landed_state: int, now_s: float) -> None:
+        """One ``Pipeline.on_landed_state`` call (the autopilot's EXTENDED_SYS_STATE)."""
+        with self._lock:
+            self._put(("pipe", {"k": "landed", "now_s": now_s, "landed_state": int(landed_state)}))
+
     def input_attitude(self, att: Attitude) -> None:
         """An attitude the link supplied (for inspection; replay uses the one given with the frame)."""
         with self._lock:
@@ -333,6 +338,7 @@ class NullRecorder:
     def input_frame(self, frame, attitude=None, range_sample=None, now_s=None, autopilot=None): pass
     def input_range(self, sample, now_s=None, time_boot_ms=None): pass
     def input_tick(self, now_s): pass
+    def input_landed(self, landed_state, now_s): pass
     def input_attitude(self, att): pass
     def output(self, kind, t_s, fields): pass
     def close(self): pass
