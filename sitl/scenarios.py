@@ -313,7 +313,7 @@ def run_scenario(name: str, light_lux: float | None = None, enhancer: str | None
     stopped = (not collided) and speed < 0.2
     violations = _ordered(link.violations)
     out = {"scenario": name, "light_lux": lux, "enhancer": enhancer or "none", "autopilot": autopilot,
-           "seed": seed, "min_clearance_m": round(float(min_clear), 3), "collided": collided,
+           "autopilot_params": model_params, "seed": seed, "min_clearance_m": round(float(min_clear), 3), "collided": collided,
            "stopped": stopped, "final_clearance_m": round(float(clear), 3),
            "final_speed_mps": round(speed, 3), "violations": violations,
            "target": scene.primitives[target].name, "min_target_clearance_m": round(float(min_target), 3),

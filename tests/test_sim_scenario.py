@@ -94,3 +94,22 @@ def test_a_recorded_scenario_inspects_and_replays_identically(tmp_path):
     assert result.frames_replayed == outcome["frames"] and result.holes == []
     _against, reports = check(result, set(), {})
     assert all(r.ok for r in reports), [(r.kind, r.missing, r.extra, r.differences[:3]) for r in reports]
+
+
+def test_sitl_param_sets_the_fake_autopilots_parameters_and_a_bad_one_is_named(tmp_path):
+    """`companion sitl --param NAME=VALUE`: the autopilot's own parameter names, over the scenario's;
+    a name the model does not know, or a malformed pair, is one line naming it, not a traceback."""
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / "o.json"
+    base = [sys.executable, "-m", "companion", "sitl", "--scenario", "approach-wall", "--duration", "0.1",
+            "--no-log", "--json", str(out)]
+    ok = subprocess.run(base + ["--param", "PRX_FILT=1", "--param", "avoid_backup_spd=0"], capture_output=True,
+                        text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    params = json.loads(out.read_text())["autopilot_params"]
+    assert params["PRX_FILT"] == 1.0 and params["AVOID_BACKUP_SPD"] == 0.0 and params["AVOID_MARGIN"] == 2.0
+    for bad, named in ((["--param", "PRX_FLIT=1"], "PRX_FLIT"), (["--param", "PRX_FILT"], "'PRX_FILT'")):
+        proc = subprocess.run(base + bad, capture_output=True, text=True, timeout=120)
+        assert proc.returncode != 0 and named in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

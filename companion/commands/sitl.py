@@ -52,6 +52,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--light", type=float, metavar="LUX", help="scene illumination (camera.sim_light_lux) "
                    "for --world or --scenario")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of the built-in fake autopilot, by the autopilot's own name "
+                        "(e.g. PRX_FILT=1 or AVOID_BACKUP_SPD=0 for ArduPilot, CP_DIST=1.5 for PX4); "
+                        "repeatable; over the world's or scenario's own settings")
     p.add_argument("--check", action="store_true",
                    help="exit 1 on a contract violation or (with --scenario) a collision")
     p.add_argument("--json", metavar="OUT", help="write the outcome as JSON")
@@ -71,9 +75,24 @@ def _write_json(path: str | None, data: dict) -> None:
         Path(path).write_text(json.dumps(data, indent=2, default=str) + "\n")
 
 
+def _params(pairs: list[str]) -> dict[str, float]:
+    """--param NAME=VALUE pairs -> {NAME: float}; the autopilot model rejects a name it does not know."""
+    out: dict[str, float] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip().upper()] = float(value)
+        except ValueError:
+            raise ConfigError(f"--param {pair!r}: use NAME=VALUE with a number, e.g. --param PRX_FILT=1") from None
+    return out
+
+
 def run(args) -> int:
+    params = _params(args.param)
     if args.scenario:
-        return _run_scenario(args)
+        return _run_scenario(args, params)
     duration_s = 20.0 if args.duration is None else args.duration
     if duration_s <= 0:
         raise ConfigError(f"--duration {duration_s}: must be positive")
@@ -95,8 +114,9 @@ def run(args) -> int:
     if not args.mavlink:
         from sitl.fake_autopilot import FakeAutopilot
         port = _free_udp_port()
-        fake = FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour=args.autopilot,
-                             **(_world_flight(world, args.autopilot, duration_s) if world else {}))
+        flight = _world_flight(world, args.autopilot, duration_s) if world else {}
+        flight["params"] = {**flight.get("params", {}), **params}
+        fake = FakeAutopilot(url=f"udpin:127.0.0.1:{port}", flavour=args.autopilot, **flight)
         fake.start()
         base["link.url"] = f"udpout:127.0.0.1:{port}"
     cfg = config_from_args(args, base)
@@ -211,7 +231,7 @@ class _SimClock:
         self.t_s = self.t0_s + elapsed_s
 
 
-def _run_scenario(args) -> int:
+def _run_scenario(args, params: dict[str, float]) -> int:
     from sitl.scenarios import run_scenario
     cfg = config_from_args(args, {"camera.source": "sim", "rangefinder.source": "sim"})
     # Recorded on the simulated clock (the scenario sets it): inspect and replay work on it as on any run.
@@ -221,7 +241,7 @@ def _run_scenario(args) -> int:
     try:
         outcome = run_scenario(args.scenario, light_lux=args.light, enhancer=_enhancer_label(cfg),
                                autopilot=args.autopilot, seed=args.seed, duration_s=args.duration, cfg=cfg,
-                               recorder=recorder, progress=sim_clock.progress)
+                               params=params or None, recorder=recorder, progress=sim_clock.progress)
     except Exception as exc:
         if recorder is not None:
             recorder.event("error", sim_clock(), stage="scenario", error=f"{type(exc).__name__}: {exc}")
