@@ -39,6 +39,7 @@ re-sent as fresh.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import time
@@ -64,6 +65,12 @@ PAD_LASER_MAX_AGE_S = 0.2 # the laser's ground height is used only this fresh (r
 PAD_BAND_MARGIN_M = 0.1   # the laser alone says "on the pad" with the camera this close to |band_low_m|
 PAD_TOL_M = 0.05          # a pixel this close to the pad's ground plane (or under it) is ground ...
 PAD_TOL_PER_M = 0.01      # ... plus this per metre of range: a 0.6-degree slope or attitude error
+# Standing still on the ground (EXTENDED_SYS_STATE ON_GROUND) the pad's height is the median of the
+# laser's last second: under 1 m a LIDAR-Lite sample is off by up to +-9 cm (sensors.md, its
+# non-linearity; sitl/lidar.py), more than PAD_TOL_M, and one high sample would turn the ground
+# ahead into an obstacle at 0.5-0.8 m, which ArduPilot's pre-arm check refuses.
+PAD_MEDIAN_S = 1.0
+PAD_MEDIAN_MIN_SAMPLES = 5
 
 
 def pad_ground_mask(depth_m: np.ndarray, intrinsics: Intrinsics, mount: Mount, roll_rad: float,
@@ -185,6 +192,7 @@ class Pipeline:
         self.frames_in = 0
         self.frames_refused = 0
         self._landed: tuple[int, float] | None = None
+        self._down_ranges: collections.deque = collections.deque(maxlen=256)   # (t_s, range_cm), valid, down
         self._gate = MotionGate() if cfg.obstacle.motion_gate else None
         self._gate_layout = None
         self.elements_held = 0                       # by the motion gate, over the run
@@ -253,6 +261,7 @@ class Pipeline:
 
         exclude, fused = None, None
         fusion_state, scale, acquiring = "off", 1.0, False
+        unfused_depth = frame.depth_m
         if self.fusion is not None:
             fused = self.fusion.update(frame, range_sample, attitude, now_s)
             frame = fused.frame
@@ -261,7 +270,10 @@ class Pipeline:
             acquiring = fused.reason.startswith("acquiring")
         pad_m = self.pad_height_m(range_sample, roll, pitch, frame.mount, capture_t_s)
         if pad_m is not None:        # on the pad: the ground the laser measures is no obstacle
-            pad = pad_ground_mask(frame.depth_m, frame.intrinsics, frame.mount, roll, pitch, pad_m,
+            # judged on the depth before the fusion's scale: on the pad that scale comes from the laser
+            # at 0.15 m, where a LIDAR-Lite reads centimetres long (sensors.md), and it would lift the
+            # ground off the laser's own plane (a 0.39 m phantom that ArduPilot refuses to arm on)
+            pad = pad_ground_mask(unfused_depth, frame.intrinsics, frame.mount, roll, pitch, pad_m,
                                   self.cfg.camera.min_depth_m)
             exclude = pad if exclude is None else (exclude | pad)
         t2 = time.perf_counter()
@@ -315,13 +327,18 @@ class Pipeline:
                 or range_sample.orientation != 25 or self.cfg.rangefinder.orientation != "down"
                 or abs(t_s - range_sample.t_s) > PAD_LASER_MAX_AGE_S):
             return None
+        landed = (self._landed is not None and self._landed[0] == MAV_LANDED_STATE_ON_GROUND
+                  and 0.0 <= t_s - self._landed[1] <= LANDED_FRESH_S)
+        range_cm = float(range_sample.range_cm)
+        if landed:                       # still on the ground: the median of the last second
+            recent = [cm for ts, cm in self._down_ranges if t_s - PAD_MEDIAN_S <= ts <= t_s + PAD_LASER_MAX_AGE_S]
+            if len(recent) >= PAD_MEDIAN_MIN_SAMPLES:
+                range_cm = float(np.median(recent))
         r = self.cfg.rangefinder
-        _, height_m = ground_plane_camera(range_sample.range_cm / 100.0, roll, pitch,
+        _, height_m = ground_plane_camera(range_cm / 100.0, roll, pitch,
                                           np.array([r.mount_x_m, r.mount_y_m, r.mount_z_m]), mount)
         if not height_m > 0.0:
             return None
-        landed = (self._landed is not None and self._landed[0] == MAV_LANDED_STATE_ON_GROUND
-                  and 0.0 <= t_s - self._landed[1] <= LANDED_FRESH_S)
         if landed or height_m < -self.cfg.obstacle.band_low_m + PAD_BAND_MARGIN_M:
             return height_m
         return None
@@ -336,8 +353,8 @@ class Pipeline:
             depth = fused.corrected(depth)
         if without_ground and fused is not None and self.cfg.fusion.ground_reject:
             exclude = self.fusion.ground_mask_for(camera_frame.depth_m)
-        if pad_m is not None:
-            pad = pad_ground_mask(depth, camera_frame.intrinsics, camera_frame.mount, roll, pitch, pad_m,
+        if pad_m is not None:        # on the uncorrected depth, as in on_frame
+            pad = pad_ground_mask(camera_frame.depth_m, camera_frame.intrinsics, camera_frame.mount, roll, pitch, pad_m,
                                   self.cfg.camera.min_depth_m)
             exclude = pad if exclude is None else (exclude | pad)
         return geometry.obstacle_distances_cm(depth, camera_frame.intrinsics, camera_frame.mount, roll, pitch,
@@ -404,6 +421,8 @@ class Pipeline:
         self._last_range_t_s = sample.t_s
         if sample.valid:
             self._last_valid_range_t_s = sample.t_s
+        if sample.valid and sample.orientation == 25:
+            self._down_ranges.append((sample.t_s, int(sample.range_cm)))
         if sample.orientation != 25 or self.cfg.rangefinder.source == "mavlink":
             return None  # forward: see above; mavlink: the autopilot has it already
         # ArduPilot applies a DISTANCE_SENSOR only when time_boot_ms changes: two samples in the

@@ -136,6 +136,26 @@ def test_landed_state_extends_the_rule_to_a_taller_pad_and_expires():
     assert p.pad_height_m(laser(13.5, 0.45), 0.0, 0.0, Mount(), 14.0) is None
 
 
+def test_standing_on_the_ground_the_pad_height_is_the_lasers_median_not_one_noisy_sample():
+    """Under 1 m a LIDAR-Lite sample is off by up to +-9 cm. ON_GROUND, the pad's height is the median
+    of the last second, so one high sample (0.29 m for a true 0.20 m) does not lift the ground plane
+    and turn the ground ahead into a 0.5-0.8 m obstacle; in the air (or without the landed state)
+    the newest sample is used, as the vehicle may be climbing."""
+    p = core()
+    rng = np.random.default_rng(3)
+    for i in range(50):                                                      # 1 s of samples at 50 Hz
+        t = 9.0 + i / 50
+        cm = int(round((0.20 - LASER_Z_M) * 100 + rng.normal(0.0, 2.0)))
+        p.on_range(RangeSample(t, cm, 5, 4000, 25, 100), t, int(t * 1000))
+    high = RangeSample(10.0, 24, 5, 4000, 25, 100)                           # 0.29 m camera height
+    p.on_range(high, 10.0, 10000)
+    assert p.pad_height_m(high, 0.0, 0.0, Mount(), 10.0) == pytest.approx(0.29, abs=0.005)   # not landed
+    p.on_landed_state(1, 9.8)
+    assert p.pad_height_m(high, 0.0, 0.0, Mount(), 10.0) == pytest.approx(0.20, abs=0.01)    # the median
+    p.on_landed_state(2, 9.9)                                                                 # in the air
+    assert p.pad_height_m(high, 0.0, 0.0, Mount(), 10.0) == pytest.approx(0.29, abs=0.005)   # the newest
+
+
 def test_pad_mask_takes_ground_and_too_close_ground_but_not_what_stands_on_it():
     z = scene_depth(0.2, box=(1.0, 0.3, 0.4), noise=0.0)
     mask = pad_ground_mask(z, INTR, Mount(), 0.0, 0.0, 0.2, 0.3)

@@ -121,9 +121,12 @@ def test_sitl_on_the_yard_pad_ardupilot_arms_and_stops_at_the_brick_wall(tmp_pat
     print(flight)
     assert flight["armed"] and flight["landed_state"] == 2
     refused = flight["arm_refused"]
+    # In real time the first attempt may come before the companion's first message ("PreArm: PRX1:
+    # No Data"); the ground ahead is never refused on (the pad rule, with the laser's median and the
+    # depth before the fusion's pad-made scale: tests/test_landed.py).
     assert refused["armed_after_s"] is not None and refused["armed_after_s"] <= 4.0
     for text in (refused["first_text"], refused["last_text"]):
-        assert text is None or not text.startswith("PreArm: Proximity ")     # never refused for a near reading
+        assert text is None or not text.startswith("PreArm: Proximity "), text
     assert not flight["collided"] and flight["min_clearance_m"] > 1.2
     assert flight["pos_ned"][0] > 5.0                                           # it flew toward the wall
     assert summary["autopilot"]["violations"] == []
