@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CompanionError, ConfigError, ModelError
+from ..errors import CompanionError, ConfigError
 
 OPSET = 17
 INPUT_NAMES = {"paper-depth": ["depth_n"], "paper-stereo": ["depth_n", "left", "right"],

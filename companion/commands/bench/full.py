@@ -63,7 +63,6 @@ def bench_full(width: int, height: int, duration_s: float, warmup_s: float, enha
     and ``consensus`` runs its hover stage on every frame."""
     from sitl.fake_autopilot import FakeAutopilot, sine_pitch
     from ...config import load_config
-    from ... import geometry
     from ...daemon import Daemon, make_pipeline
     from ...link import MavlinkLink
     from ...sources import open_range_source
