@@ -20,7 +20,8 @@ ahead is in the band and at grazing angles the fusion's depth-relative ground te
 it through; ArduPilot then refuses to arm ("PreArm: Proximity ... (want > 0.6m)"). While the
 vehicle is landed -- the autopilot's EXTENDED_SYS_STATE says ON_GROUND (``on_landed_state``), or
 the downward laser puts the camera within ``|band_low_m| + PAD_BAND_MARGIN_M`` of the ground --
-and the laser is fresh, the ground is the level plane the laser measures: pixels whose levelled
+and the laser is fresh, the ground is the level plane the laser measures (while ON_GROUND, the
+median of its last second: ``PAD_MEDIAN_S``): pixels of the depth before the fusion's scale whose levelled
 height is within ``PAD_TOL_M + PAD_TOL_PER_M x range`` of it (or below it), and "too close" (-inf)
 pixels on rays that meet it nearer than the camera's ``min_depth_m``, are ground and say nothing.
 Anything standing on the ground (a box 1 m ahead) still is an obstacle. A sector whose only
